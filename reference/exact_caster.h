@@ -37,6 +37,7 @@ struct RayIntegral {
   double U = 0.0;       // line integral of mu (mu * mm)
   double L_mm = 0.0;    // length of the segment inside the volume box
   int64_t steps = 0;    // voxels visited
+  bool general = false; // integrated by the general loop (two minor crossings tied into one slab)
 };
 
 class ExactCaster : public Renderer {
@@ -53,10 +54,24 @@ class ExactCaster : public Renderer {
   RayIntegral integrate_grid(const Eigen::Vector3d& a_g, const Eigen::Vector3d& b_g, double length_w_mm) const;
   // One world segment at a pose.
   RayIntegral integrate(const Eigen::Affine3d& T_grid_w, const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w) const;
+  // Up to kPacketSize segments a_g -> b_g[l] from one source (grid frame): the same values,
+  // bit for bit, as integrate_grid for each (render() uses this).
+  static constexpr int kPacketSize = 8;
+  void integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen::Vector3d* b_g, const double* length_w_mm,
+                             int count, RayIntegral* out) const;
+  // Two traversals give the same integral up to the order of the sums (~1e-16 relative):
+  //   SIMD (default where the CPU has AVX-512F/VL/DQ and the volume has < 2^31 voxels): the
+  //     slab traversal, eight rays at a time (set-up and traversal), and its one-ray copy in
+  //     integrate_grid; a ray whose minor crossings tie into one slab takes the general loop;
+  //   scalar (set_simd(false), or no AVX-512): the general Amanatides-Woo loop for every ray.
+  // Within one caster every path gives identical bits.
+  void set_simd(bool enable);
+  bool simd() const { return simd_; }
 
  private:
   const Volume& mu_;
   Eigen::Affine3d T_grid_ct_;
+  bool simd_ = false;
 };
 
 }  // namespace drrlab

@@ -389,6 +389,116 @@ TEST(ExactCaster, ThreadCountDeterminism) {
                                images[0].channels[c].size() * sizeof(double)));
 }
 
+// The packet (AVX-512) path gives the one-ray values bit for bit: random oblique volumes and
+// rays, and the stiff rays of the slab traversal (45-degree ties that fall back to the general
+// loop, axis-parallel rays, misses, sources and pixels inside the volume, mixed major axes).
+TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
+  test::FpTrap trap;
+  std::mt19937_64 rng(31);
+  std::uniform_real_distribution<double> u(-1, 1);
+  int64_t rays = 0, general = 0;
+  for (int trial = 0; trial < 12; ++trial) {
+    const std::array<int64_t, 3> dims{1 + static_cast<int64_t>(rng() % 17), 1 + static_cast<int64_t>(rng() % 17),
+                                      1 + static_cast<int64_t>(rng() % 17)};
+    const bool unit = trial % 3 == 0;  // 1 mm axis-aligned grid: lattice ties
+    const Volume v = unit ? unit_grid({10, 10, 10}, rng)
+                          : make_volume(dims, Vec(0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng))),
+                                        Vec(u(rng), u(rng), u(rng)), random_rotation(rng), rng);
+    ExactCaster packet(v), scalar(v);  // packets vs one ray of the same caster; vs scalar
+    scalar.set_simd(false);
+    const Eigen::Affine3d T = packet.T_grid_w(Pose{});
+    const Vec c = v.center_ct_mm();  // world = CT at the identity pose
+    for (int batch = 0; batch < 100; ++batch) {
+      const int count = 1 + static_cast<int>(rng() % ExactCaster::kPacketSize);
+      Vec a_w = c + 40.0 * Vec(u(rng), u(rng), u(rng));
+      if (batch % 10 == 3) a_w = c;  // source inside the volume
+      Vec b_w[ExactCaster::kPacketSize], b_g[ExactCaster::kPacketSize];
+      double len[ExactCaster::kPacketSize];
+      const Vec dir = Vec(u(rng), u(rng), u(rng)).normalized();
+      for (int l = 0; l < count; ++l) {
+        switch (batch % 5) {
+          case 0:  // neighbouring pixels of a cone beam
+            b_w[l] = a_w + 60.0 * dir + 0.3 * l * Vec(1, 0.2, -0.1);
+            break;
+          case 1:  // 45-degree rays whose x and y crossings are a few ulps apart: ties
+            if (l == 0) {
+              const double phase = 0.05 + 0.9 * std::abs(u(rng));
+              const double ulps = static_cast<double>(static_cast<int>(rng() % 41) - 20);
+              a_w = Vec(-3 + phase, -3 + phase + ulps * 0x1p-52, 0.3 + 0.4 * std::abs(u(rng)));
+            }
+            b_w[l] = a_w + Vec(20, 20, 3 * std::abs(u(rng)));
+            break;
+          case 2:  // axis-parallel and in-plane rays
+            b_w[l] = a_w + Vec(l % 3 == 0 ? 50 : 0, l % 3 == 1 ? 50 : 0, l % 3 == 2 ? 50 : 0) + Vec(0, 0, l > 4 ? 3 : 0);
+            break;
+          case 3:  // mixed major axes and misses in one packet
+            b_w[l] = a_w + 50.0 * Vec(u(rng), u(rng), u(rng));
+            break;
+          default:  // short segments ending inside the volume
+            b_w[l] = c + 2.0 * Vec(u(rng), u(rng), u(rng));
+        }
+        b_g[l] = T * b_w[l];
+        len[l] = (b_w[l] - a_w).norm();
+      }
+      RayIntegral got[ExactCaster::kPacketSize];
+      packet.integrate_grid_packet(T * a_w, b_g, len, count, got);
+      for (int l = 0; l < count; ++l) {
+        const RayIntegral want = packet.integrate_grid(T * a_w, b_g[l], len[l]);
+        ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0)
+            << "trial " << trial << " batch " << batch << " lane " << l << ": " << got[l].U << " vs " << want.U;
+        ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
+        ASSERT_EQ(got[l].steps, want.steps);
+        ASSERT_EQ(got[l].general, want.general);
+        general += want.general;
+        // The scalar traversal differs only in the order of the sums.
+        const RayIntegral other = scalar.integrate_grid(T * a_w, b_g[l], len[l]);
+        ASSERT_LE(std::abs(other.U - want.U), 1e-14 * std::max(std::abs(want.U), voxel_floor(v)));
+        ASSERT_EQ(other.L_mm, want.L_mm);
+        ASSERT_EQ(other.steps, want.steps);
+        ++rays;
+      }
+    }
+  }
+  if (ExactCaster(unit_grid({1, 1, 1}, rng)).simd()) {
+    EXPECT_GT(general, 0) << "no ray exercised the general loop";
+  }
+  std::printf("[ packet ] %lld rays bit-identical, %lld by the general loop (AVX-512 packets: %s)\n",
+              static_cast<long long>(rays), static_cast<long long>(general),
+              ExactCaster(unit_grid({1, 1, 1}, rng)).simd() ? "yes" : "no, scalar path on this CPU");
+}
+
+// render() (packets) equals one integrate_grid per pixel, SIMD on and off.
+TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
+  std::mt19937_64 rng(32);
+  const Volume v = make_volume({23, 19, 29}, Vec(1.2, 0.8, 1.0), Vec(-12, -8, -15), random_rotation(rng), rng);
+  Imager im;
+  im.source_w_mm = Vec(5, -300, 2);
+  im.center_w_mm = Vec(0, 200, 0);
+  im.u_w = Vec::UnitX();
+  im.v_w = Vec(0, 0, -1);
+  im.cols = 45;  // not a multiple of the packet size
+  im.rows = 37;
+  im.du_mm = im.dv_mm = 1.7;
+  Pose pose;
+  pose.values = {2.5, -1, 3, 12, -7, 4};
+  RenderRequest req;
+  req.want_L = true;
+  for (bool simd : {true, false}) {
+    ExactCaster caster(v);
+    caster.set_simd(simd);
+    const Image image = caster.render(im, pose, req);
+    const Eigen::Affine3d T = caster.T_grid_w(pose);
+    for (int r = 0; r < im.rows; ++r)
+      for (int c = 0; c < im.cols; ++c) {
+        const Vec p = im.pixel_center_w(c, r);
+        const RayIntegral want = caster.integrate_grid(T * im.source_w_mm, T * p, (p - im.source_w_mm).norm());
+        const size_t n = static_cast<size_t>(r) * im.cols + c;
+        ASSERT_EQ(std::memcmp(&image.find("U")->at(n), &want.U, sizeof(double)), 0) << c << "," << r;
+        ASSERT_EQ(std::memcmp(&image.find("L")->at(n), &want.L_mm, sizeof(double)), 0) << c << "," << r;
+      }
+  }
+}
+
 TEST(ExactCaster, DerivativesAreRefusedWithAReason) {
   std::mt19937_64 rng(16);
   const Volume v = unit_grid({2, 2, 2}, rng);

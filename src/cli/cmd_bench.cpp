@@ -9,8 +9,8 @@
 //     gets the mu volume re-indexed to identity direction (same voxels, same places).
 //   * The reference integrates mu computed in double from the file's HU, so the float32
 //     storage of our volume is the only loss ours is charged with.
-//   * Only the render call is timed for ours (median of --repeat). For plastimatch its own
-//     "Total time" line is used (median of --repeat): it covers the render and writing
+//   * Only the render call is timed for ours (minimum of --repeat, or median with --median).
+//     For plastimatch its own "Total time" line is used (the same statistic): it covers the render and writing
 //     the image ("I/O time", kept in the CSV) but not process start or reading the
 //     volume (checked on 1.9.4: an 8 x 8 DRR of a 5.5 MB volume reports 0.8 ms of a
 //     0.19 s run), so it is the closest to a render-only time we can get from outside.
@@ -74,6 +74,7 @@ struct BenchOptions {
   std::string data;
   std::vector<int> sizes{256, 512, 1024};
   int repeat = 3;
+  bool median = false;  // summarise the repeats by their median instead of their minimum
   std::string out = "out/bench";
   bool no_plastimatch = false;
   int reference_stride = 0;  // 0: automatic
@@ -86,6 +87,14 @@ struct BenchOptions {
 
 double seconds_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+// The statistic of the timed repeats: the minimum by default (the least disturbed run; these
+// machines are shared and noisy, and both renderers are summarised the same way), or the median.
+bool g_use_median = false;
+double median(std::vector<double> v);
+double summarise_times(const std::vector<double>& v) {
+  return g_use_median ? median(v) : *std::min_element(v.begin(), v.end());
 }
 
 double median(std::vector<double> v) {
@@ -489,8 +498,8 @@ PlastimatchRun run_plastimatch(const fs::path& exe, const std::string& algorithm
                       ? parse_seconds(log, "I/O time:", log_path.string())
                       : 0.0);
   }
-  res.total_s = median(totals);
-  res.io_s = median(ios);
+  res.total_s = summarise_times(totals);
+  res.io_s = summarise_times(ios);
 
   res.pfm = prefix.string() + "0000.pfm";
   res.projection = read_projection_file(prefix.string() + "0000.txt");
@@ -637,6 +646,7 @@ void print_table(const std::vector<Row>& rows) {
 // ---------------------------------------------------------------------------------
 
 void run_bench_exact(const BenchOptions& opt, const Common& common) {
+  g_use_median = opt.median;
   const auto guard = apply_common(common);
   const auto start = std::chrono::steady_clock::now();
   fs::path data_dir = opt.data;
@@ -764,7 +774,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
       r.n = n;
       r.renderer = "ours (exact)";
       r.renderer_id = "ours";
-      r.time_s = median(times);
+      r.time_s = summarise_times(times);
       r.rays = rays;
       r.voxel_steps = steps;
       r.stride = c.stride;
@@ -871,8 +881,8 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
   // Report.
   std::printf(
       "drrlab bench exact: AP view, source %.0f mm from the volume centre, detector at %.0f mm, "
-      "%.1f mm square; median of %d run(s)\n",
-      kSourceToIsoMm, kSourceToDetMm, kDetectorMm, opt.repeat);
+      "%.1f mm square; %s of %d run(s)\n",
+      kSourceToIsoMm, kSourceToDetMm, kDetectorMm, g_use_median ? "median" : "minimum", opt.repeat);
   std::printf(
       "reference: independent long-double Siddon on mu computed in double from HU, every K-th pixel "
       "(K = reference_stride in the CSV); errors over pixels with ref > %.0e * max(ref), RMS relative to "
@@ -947,7 +957,8 @@ void add_bench_command(CLI::App& app, Common& common) {
   exact->add_option("--sizes", opt->sizes, "detector sizes N (N x N pixels), comma separated")
       ->delimiter(',')
       ->capture_default_str();
-  exact->add_option("--repeat", opt->repeat, "timed runs per renderer (median)")
+  exact->add_flag("--median", opt->median, "summarise the timed runs by their median (default: minimum)");
+  exact->add_option("--repeat", opt->repeat, "timed runs per renderer (minimum, or median with --median)")
       ->check(CLI::Range(1, 1000))
       ->capture_default_str();
   exact->add_option("--out", opt->out, "output folder (CSV, PNG, scratch)")->capture_default_str();
