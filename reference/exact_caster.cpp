@@ -8,6 +8,7 @@
 #include <limits>
 
 #include "src/error.h"
+#include "src/numerics.h"
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DRRLAB_EXACT_AVX512 1
@@ -51,12 +52,6 @@ RayIntegral ExactCaster::integrate(const Eigen::Affine3d& T_grid_w, const Eigen:
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
-
-// floor() for values already clamped to a small range (no libm call on the hot path).
-inline int64_t floor_small(double x) {
-  const auto i = static_cast<int64_t>(x);
-  return i - static_cast<int64_t>(x < static_cast<double>(i));
-}
 
 // a + b = s + *err exactly (Knuth's two-sum).
 inline double two_sum(double a, double b, double* err) {
@@ -651,15 +646,23 @@ void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen:
 
 Image ExactCaster::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                           RenderStats* stats) const {
+  Image image;
+  render_into(imager, pose, request, image, stats);
+  return image;
+}
+
+void ExactCaster::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& image,
+                              RenderStats* stats) const {
   if (request.derivatives)
     fail("render.derivatives",
          "the exact caster integrates a piecewise-constant field, whose pose derivative is a distribution "
          "(jumps at voxel faces), not an image; use method \"trilinear\", \"sampled\" or \"analytic\"");
-  Image image(imager.cols, imager.rows);
-  std::vector<double>* U = request.want_U ? &image.add_channel("U") : nullptr;
-  std::vector<double>* L = request.want_L ? &image.add_channel("L") : nullptr;
-  // Channels are added before taking pointers to both (add_channel may reallocate).
-  if (request.want_U) U = image.find("U");
+  std::vector<std::string> names;
+  if (request.want_U) names.push_back("U");
+  if (request.want_L) names.push_back("L");
+  image.reset(imager.cols, imager.rows, names);  // every pixel is written below
+  std::vector<double>* U = request.want_U ? image.find("U") : nullptr;
+  std::vector<double>* L = request.want_L ? image.find("L") : nullptr;
   const Eigen::Affine3d T = T_grid_w(pose);
   const Eigen::Vector3d a_g = T * imager.source_w_mm;
   const int cols = imager.cols;
@@ -695,7 +698,6 @@ Image ExactCaster::render(const Imager& imager, const Pose& pose, const RenderRe
         }
         if (request.progress) request.progress->add(pixels);
       });
-  return image;
 }
 
 }  // namespace drrlab

@@ -47,6 +47,8 @@ class ExactCaster : public Renderer {
   std::string method() const override { return "exact"; }
   Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                RenderStats* stats = nullptr) const override;
+  void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                   RenderStats* stats = nullptr) const override;
 
   // World -> grid frame for a pose.
   Eigen::Affine3d T_grid_w(const Pose& pose) const;

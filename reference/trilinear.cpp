@@ -9,6 +9,7 @@
 #include <string>
 
 #include "src/error.h"
+#include "src/numerics.h"
 
 namespace drrlab {
 
@@ -21,12 +22,6 @@ constexpr double kGaussNode = 0.57735026918962576450914878050195746;
 constexpr double kTinyDirection = 1e-290;
 // Pose parameters: 6 (euler) or 7 (quaternion).
 constexpr int kMaxParameters = 7;
-
-// floor() for values already clamped to a small range (no libm call on the hot path).
-inline int64_t floor_small(double x) {
-  const auto i = static_cast<int64_t>(x);
-  return i - static_cast<int64_t>(x < static_cast<double>(i));
-}
 
 // What is accumulated along one ray, in the cell frame, with tau the parameter measured
 // from the entry point: U = integral F dtau, g0 = integral grad F dtau, g1 = integral tau
@@ -337,16 +332,18 @@ void finish(const Moments& s, const Clipped& c, const TrilinearField::Frame& fr,
 }
 
 // The shared render loop: channels U, L, dU/d*, 8 x 64 tiles, one ray per pixel.
+// Into `image`, reusing its buffers when it already holds these channels (Image::reset; every
+// pixel is written).
 template <typename RayFn>
-Image render_image(const Imager& imager, const Pose& pose, const RenderRequest& request, RenderStats* stats,
-                   const RayFn& ray) {
-  Image image(imager.cols, imager.rows);
+void render_image(const Imager& imager, const Pose& pose, const RenderRequest& request, RenderStats* stats,
+                  const RayFn& ray, Image& image) {
   const std::vector<std::string> params = pose.parameter_names();
-  if (request.want_U) image.add_channel("U");
-  if (request.want_L) image.add_channel("L");
+  std::vector<std::string> names;
+  if (request.want_U) names.push_back("U");
+  if (request.want_L) names.push_back("L");
   if (request.derivatives)
-    for (const auto& name : params) image.add_channel("dU/d" + name);
-  // Pointers are taken after every add_channel (which may reallocate).
+    for (const auto& name : params) names.push_back("dU/d" + name);
+  image.reset(imager.cols, imager.rows, names);
   std::vector<double>* U = request.want_U ? image.find("U") : nullptr;
   std::vector<double>* L = request.want_L ? image.find("L") : nullptr;
   std::vector<std::vector<double>*> dU;
@@ -373,7 +370,6 @@ Image render_image(const Imager& imager, const Pose& pose, const RenderRequest& 
                       }
                       if (request.progress) request.progress->add(pixels);
                     });
-  return image;
 }
 
 // Component-wise (Eigen's allFinite() computes x - x, which raises FE_INVALID on inf).
@@ -464,11 +460,21 @@ RayOut integrator_ray(const TrilinearField& field, const TrilinearField::Frame& 
 
 Image TrilinearIntegrator::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                   RenderStats* stats) const {
+  Image image;
+  render_into(imager, pose, request, image, stats);
+  return image;
+}
+
+void TrilinearIntegrator::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                                      Image& out, RenderStats* stats) const {
   const TrilinearField::Frame fr = field_.frame(pose);
   const Eigen::Vector3d a_c = fr.T_cell_w * imager.source_w_mm;
-  return render_image(imager, pose, request, stats, [&](const Eigen::Vector3d& p_w) {
-    return integrator_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives);
-  });
+  render_image(
+      imager, pose, request, stats,
+      [&](const Eigen::Vector3d& p_w) {
+        return integrator_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives);
+      },
+      out);
 }
 
 TrilinearRay TrilinearIntegrator::integrate(const Pose& pose, const Eigen::Vector3d& a_w,
@@ -509,11 +515,21 @@ RayOut sampler_ray(const TrilinearField& field, const TrilinearField::Frame& fr,
 
 Image FixedStepSampler::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                RenderStats* stats) const {
+  Image image;
+  render_into(imager, pose, request, image, stats);
+  return image;
+}
+
+void FixedStepSampler::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                                   Image& out, RenderStats* stats) const {
   const TrilinearField::Frame fr = field_.frame(pose);
   const Eigen::Vector3d a_c = fr.T_cell_w * imager.source_w_mm;
-  return render_image(imager, pose, request, stats, [&](const Eigen::Vector3d& p_w) {
-    return sampler_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives, step_mm_, max_samples_);
-  });
+  render_image(
+      imager, pose, request, stats,
+      [&](const Eigen::Vector3d& p_w) {
+        return sampler_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives, step_mm_, max_samples_);
+      },
+      out);
 }
 
 TrilinearRay FixedStepSampler::integrate(const Pose& pose, const Eigen::Vector3d& a_w,

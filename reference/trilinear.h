@@ -148,6 +148,8 @@ class TrilinearIntegrator : public Renderer {
   // Channels: U (want_U), L (want_L), then dU/d<parameter> (derivatives).
   Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                RenderStats* stats = nullptr) const override;
+  void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                   RenderStats* stats = nullptr) const override;
 
   // One world segment a -> b at a pose (for tests and tools; render() is the fast path).
   TrilinearRay integrate(const Pose& pose, const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w,
@@ -166,6 +168,8 @@ class FixedStepSampler : public Renderer {
   std::string method() const override { return "sampled"; }
   Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                RenderStats* stats = nullptr) const override;
+  void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                   RenderStats* stats = nullptr) const override;
   TrilinearRay integrate(const Pose& pose, const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w,
                          bool derivatives = false) const;
   double step_mm() const { return step_mm_; }

@@ -159,6 +159,12 @@ bool reserved_attribute(const Imf::Header& header, const std::string& name) {
 // ---------------------------------------------------------------------------------------
 // Image
 
+void Image::reset(int w, int h, const std::vector<std::string>& channel_names) {
+  if (w == width && h == height && names == channel_names) return;
+  *this = Image(w, h);
+  for (const std::string& n : channel_names) add_channel(n);
+}
+
 std::vector<double>& Image::add_channel(const std::string& name, double fill) {
   if (name.empty()) fail("", "channel name is empty");
   if (width < 0 || height < 0)

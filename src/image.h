@@ -23,6 +23,12 @@ struct Image {
   Image() = default;
   Image(int w, int h) : width(w), height(h) {}
   std::vector<double>& add_channel(const std::string& name, double fill = 0.0);
+  // Makes this a w x h image with exactly the channels `channel_names`, in that order. When it
+  // already is one, nothing is allocated and the values are left as they are (the caller
+  // overwrites every pixel): a loop rendering many poses into one Image reuses its buffers,
+  // where fresh ones cost a page fault per 4 KiB (about 10 ms for 4 MiB on the virtual machines
+  // this is benchmarked on). Otherwise the channels are (re)made, zero-filled.
+  void reset(int w, int h, const std::vector<std::string>& channel_names);
   const std::vector<double>* find(const std::string& name) const;
   std::vector<double>* find(const std::string& name);
   const std::vector<double>& channel(const std::string& name) const;  // throws if absent

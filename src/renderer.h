@@ -35,6 +35,13 @@ class Renderer {
   // Channels appear in the order U, L (those requested).
   virtual Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                        RenderStats* stats = nullptr) const = 0;
+  // The same image, into `out`: renderers that override it reuse out's buffers when it already
+  // holds the same channels (Image::reset), as a loop over many poses (registration,
+  // benchmarks) wants. The default renders a new image and moves it in.
+  virtual void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                           RenderStats* stats = nullptr) const {
+    out = render(imager, pose, request, stats);
+  }
 };
 
 // Photon fluence of eq. 3.7, f = f0 (r0 / |p3 - p0|)^2 exp(-U), as channel "fluence".

@@ -483,10 +483,14 @@ TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
   pose.values = {2.5, -1, 3, 12, -7, 4};
   RenderRequest req;
   req.want_L = true;
+  Image reused;  // render_into over a previous image of another pose equals a fresh render
   for (bool simd : {true, false}) {
     ExactCaster caster(v);
     caster.set_simd(simd);
     const Image image = caster.render(im, pose, req);
+    caster.render_into(im, Pose{}, req, reused);
+    caster.render_into(im, pose, req, reused);
+    EXPECT_EQ(reused.channels, image.channels);
     const Eigen::Affine3d T = caster.T_grid_w(pose);
     for (int r = 0; r < im.rows; ++r)
       for (int c = 0; c < im.cols; ++c) {

@@ -116,6 +116,26 @@ TEST(Image, AddFindChannel) {
 
 // ---- EXR round trip -------------------------------------------------------------------
 
+// reset keeps the buffers (no allocation, values left) for the same size and channels, and
+// remakes zeroed channels otherwise.
+TEST(Image, ResetReusesMatchingBuffers) {
+  Image im;
+  im.reset(3, 2, {"U", "L"});
+  ASSERT_EQ(im.channels.size(), 2u);
+  EXPECT_EQ(im.channels[0], std::vector<double>(6, 0.0));
+  im.channels[0][4] = 7.0;
+  const double* before = im.channels[0].data();
+  im.reset(3, 2, {"U", "L"});
+  EXPECT_EQ(im.channels[0].data(), before);
+  EXPECT_EQ(im.channels[0][4], 7.0);
+  im.reset(3, 2, {"U"});
+  EXPECT_EQ(im.names, std::vector<std::string>{"U"});
+  EXPECT_EQ(im.channels[0], std::vector<double>(6, 0.0));
+  im.reset(2, 2, {"U"});
+  EXPECT_EQ(im.width, 2);
+  EXPECT_EQ(im.channels[0].size(), 4u);
+}
+
 TEST(Exr, RoundTripPartsChannelsAttributesOddSizes) {
   const auto path = scratch_dir() / "multi.exr";
   std::vector<ExrPart> parts;
