@@ -46,6 +46,10 @@ RenderRequest request_for(const Scene& scene) {
 
 std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& data) {
   const std::string& m = scene.render.method;
+  if (scene.mu_air_per_mm != 0.0 && scene.render.derivatives)
+    fail(scene.file.string(),
+         "attenuation.mu_air_per_mm: not with render.derivatives (the air term's pose derivative, -mu_air dL/dpose, "
+         "is not computed by any renderer); set mu_air_per_mm to 0 or derivatives to false");
   if (scene.render.derivatives && m == "exact")
     fail(scene.file.string(),
          "render.derivatives: the exact caster integrates a piecewise-constant field whose pose derivative is a "
@@ -81,6 +85,27 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
 #include "drrlab/version.h"
 
 namespace drrlab {
+
+void add_air_attenuation(Image& image, const Imager& imager, double mu_air_per_mm, bool drop_L) {
+  std::vector<double>* U = image.find("U");
+  std::vector<double>* L = image.find("L");
+  DRRLAB_CHECK(U && L, "the air term needs channels U and L");
+  const std::vector<double>* valid = image.find("valid");
+  for (int r = 0; r < image.height; ++r)
+    for (int c = 0; c < image.width; ++c) {
+      const size_t px = static_cast<size_t>(r) * image.width + c;
+      if (valid && !((*valid)[px] > 0.5)) continue;  // an invalid pixel stays 0
+      const double length = (imager.pixel_center_w(c, r) - imager.source_w_mm).norm();
+      (*U)[px] += mu_air_per_mm * (length - (*L)[px]);
+    }
+  if (drop_L)
+    for (size_t n = 0; n < image.names.size(); ++n)
+      if (image.names[n] == "L") {
+        image.names.erase(image.names.begin() + static_cast<long>(n));
+        image.channels.erase(image.channels.begin() + static_cast<long>(n));
+        break;
+      }
+}
 
 namespace {
 
@@ -118,6 +143,8 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   report.prepare_seconds = seconds_since(t_prepare);
 
   RenderRequest request = request_for(scene);
+  const bool air = scene.mu_air_per_mm != 0.0;
+  if (air) request.want_L = request.want_U = true;  // U += mu_air (|p3 - p0| - L)
   int64_t total_pixels = 0;
   for (const auto& im : scene.imagers) total_pixels += static_cast<int64_t>(im.cols) * im.rows;
   ProgressReporter bar("render " + scene.render.method, total_pixels * static_cast<int64_t>(scene.poses.size()),
@@ -132,6 +159,7 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
       ExrPart part;
       part.name = imager.name;
       part.image = renderer->render(imager, scene.poses[p], request, &stats);
+      if (air) add_air_attenuation(part.image, imager, scene.mu_air_per_mm, !scene.render.wants("L"));
       if (scene.render.wants("fluence"))
         add_fluence_channel(part.image, imager, scene.render.fluence_f0, scene.render.fluence_r0_mm);
       if (!scene.render.wants("U") && part.image.find("U")) {  // U was only the fluence's input

@@ -36,6 +36,12 @@ RenderRequest request_for(const Scene& scene);
 
 namespace drrlab {
 
+// Seed eq. 3.3: U += mu_air (|p3 - p0| - L) per pixel (pixels with valid = 0 stay 0), from the image's U
+// and L channels; removes L afterwards when drop_L. render_scene applies it for
+// attenuation.mu_air_per_mm != 0 with every method that gives L (exact, trilinear, sampled, analytic, and
+// transgraph files built with transgraph.path_length).
+void add_air_attenuation(Image& image, const Imager& imager, double mu_air_per_mm, bool drop_L);
+
 struct SceneRenderReport {
   std::vector<std::filesystem::path> written;  // EXR files (then previews)
   double prepare_seconds = 0, render_seconds = 0;

@@ -23,6 +23,7 @@
 #include "reference/exact_caster.h"
 #include "reference/trilinear.h"
 #include "src/error.h"
+#include "src/numerics.h"
 #include "src/strict_json.h"
 
 namespace drrlab {
@@ -114,6 +115,24 @@ const char* to_string(TransgraphValueType type) {
   return "?";
 }
 
+bool parse_transgraph_layout(const std::string& name, TransgraphLayout* layout) {
+  if (name == "naive")
+    *layout = TransgraphLayout::kNaive;
+  else if (name == "blocked")
+    *layout = TransgraphLayout::kBlocked;
+  else if (name == "offset-major")
+    *layout = TransgraphLayout::kOffsetMajor;
+  else
+    return false;
+  return true;
+}
+
+const char* to_string(TransgraphLayout layout) {
+  return layout == TransgraphLayout::kBlocked       ? "blocked"
+         : layout == TransgraphLayout::kOffsetMajor ? "offset-major"
+                                                    : "naive";
+}
+
 namespace {
 
 // quantised16 (header "Value types"): the scale and offset from the minimum and maximum of
@@ -147,9 +166,20 @@ struct Float32Values {
   const float* v;
   double operator()(int64_t i) const { return v[i]; }
 };
+// Every binary16 value as a float (256 KiB, built once): one load per decoded value instead of
+// half_to_float's branches on the hot path (16 decodes a pixel).
+const float* half_table() {
+  static const std::vector<float> table = [] {
+    std::vector<float> t(65536);
+    for (uint32_t h = 0; h < 65536; ++h) t[h] = half_to_float(static_cast<uint16_t>(h));
+    return t;
+  }();
+  return table.data();
+}
 struct Float16Values {
   const uint16_t* v;
-  double operator()(int64_t i) const { return half_to_float(v[i]); }
+  const float* table = half_table();
+  double operator()(int64_t i) const { return table[v[i]]; }
 };
 struct Quantised16Values {
   const uint16_t* v;
@@ -171,9 +201,21 @@ decltype(auto) with_values(const TransgraphTable& tb, F&& f) {
   return f(Float32Values{tb.values});
 }
 
-template <class Values>
+template <TransgraphLayout kLayout, class Values>
 bool interpolate_values(const TransgraphTable& tb, const Values& values, double s, double t, double u,
-                        double v, double* U, double* grad);
+                        double v, double* U, double* grad, double inv_ds, double inv_dc);
+
+// Calls f(values, layout tag) with the table's decoder and layout as compile-time choices.
+template <class F>
+decltype(auto) with_table(const TransgraphTable& tb, F&& f) {
+  return with_values(tb, [&](const auto& values) {
+    if (tb.layout == TransgraphLayout::kBlocked)
+      return f(values, std::integral_constant<TransgraphLayout, TransgraphLayout::kBlocked>{});
+    if (tb.layout == TransgraphLayout::kOffsetMajor)
+      return f(values, std::integral_constant<TransgraphLayout, TransgraphLayout::kOffsetMajor>{});
+    return f(values, std::integral_constant<TransgraphLayout, TransgraphLayout::kNaive>{});
+  });
+}
 
 }  // namespace
 
@@ -242,6 +284,16 @@ TransgraphSettings parse_transgraph_settings(const Scene& scene) {
       *out = number(*v, file, f.child(key));
       if (!(*out > 0)) fail(file, f.child(key) + ": must be > 0 (mm)");
     }
+  if (const json* v = f.optional("layout")) {
+    st.layout = string(*v, file, "transgraph.layout");
+    TransgraphLayout layout;
+    if (!parse_transgraph_layout(st.layout, &layout))
+      fail(file, "transgraph.layout: must be \"offset-major\", \"blocked\" or \"naive\", got \"" + st.layout + "\"");
+  }
+  if (const json* v = f.optional("path_length")) {
+    if (!v->is_boolean()) fail(file, "transgraph.path_length: must be true or false");
+    st.path_length = v->get<bool>();
+  }
   if (const json* v = f.optional("pose_samples")) {
     if (!v->is_number_integer() || v->get<int64_t>() < 2 || v->get<int64_t>() > 9)
       fail(file, "transgraph.pose_samples: must be an integer from 2 to 9");
@@ -256,36 +308,70 @@ TransgraphSettings parse_transgraph_settings(const Scene& scene) {
 // ---------------------------------------------------------------------------------
 
 bool TransgraphTable::interpolate(double s, double t, double u, double v, double* U, double* grad) const {
-  return with_values(
-      *this, [&](const auto& values) { return interpolate_values(*this, values, s, t, u, v, U, grad); });
+  return with_table(*this, [&](const auto& values, auto layout) {
+    return interpolate_values<decltype(layout)::value>(*this, values, s, t, u, v, U, grad, 1.0 / ds_mm, 1.0 / dc_mm);
+  });
 }
 
 namespace {
 
-template <class Values>
+// inv_ds = 1 / ds_mm and inv_dc = 1 / dc_mm (computed once per render by the renderer).
+template <TransgraphLayout kLayout, class Values>
 bool interpolate_values(const TransgraphTable& tb, const Values& values, double s, double t, double u,
-                        double v, double* U, double* grad) {
-  const double s_lo_mm = tb.s_lo_mm, t_lo_mm = tb.t_lo_mm, ds_mm = tb.ds_mm, dc_mm = tb.dc_mm;
+                        double v, double* U, double* grad, double inv_ds, double inv_dc) {
+  const double s_lo_mm = tb.s_lo_mm, t_lo_mm = tb.t_lo_mm;
   const int32_t ns = tb.ns, nt = tb.nt;
-  const double fs = (s - s_lo_mm) / ds_mm, ft = (t - t_lo_mm) / ds_mm;
-  const double fa = (u - s) / dc_mm, fb = (v - t) / dc_mm;
+  const double fs = (s - s_lo_mm) * inv_ds, ft = (t - t_lo_mm) * inv_ds;
+  const double fa = (u - s) * inv_dc, fb = (v - t) * inv_dc;
   if (!(std::abs(fs) < 1e9 && std::abs(ft) < 1e9 && std::abs(fa) < 1e9 && std::abs(fb) < 1e9)) return false;
-  const double i_f = std::floor(fs), j_f = std::floor(ft), k_f = std::floor(fa), l_f = std::floor(fb);
-  const int64_t i = static_cast<int64_t>(i_f), j = static_cast<int64_t>(j_f);
-  const int64_t k = static_cast<int64_t>(k_f), l = static_cast<int64_t>(l_f);
+  const int64_t i = floor_small(fs), j = floor_small(ft), k = floor_small(fa), l = floor_small(fb);
+  const double i_f = static_cast<double>(i), j_f = static_cast<double>(j), k_f = static_cast<double>(k),
+               l_f = static_cast<double>(l);
   if (i < 0 || j < 0 || i + 1 >= ns || j + 1 >= nt) return false;
   // Interpolation coefficients of eq. 3.9 in (s, t, a, b).
   const double A = fs - i_f, B = ft - j_f, C = fa - k_f, D = fb - l_f;
   // Per C0 neighbour n = di + 2 dj: the bilinear value in (a, b) (eq. 3.13-3.14) and its
   // derivatives along C and D (eq. 3.18-3.19).
   double g[4], gc[4], gd[4];
+  // Offset-major: the four C0 images (k + dk, l + dl) as base + i + stride j (header "Value layouts").
+  [[maybe_unused]] int64_t base[4] = {0, 0, 0, 0}, stride[4] = {0, 0, 0, 0};
+  if constexpr (kLayout == TransgraphLayout::kOffsetMajor) {
+    const TransgraphOffsetMajor& om = tb.om;
+    const int64_t k0 = k - om.k_min, l0 = l - om.l_min;
+    if (k0 < 0 || l0 < 0 || k0 + 1 >= static_cast<int64_t>(om.ni.size()) ||
+        l0 + 1 >= static_cast<int64_t>(om.nj.size()))
+      return false;
+    for (int b = 0; b < 4; ++b) {
+      const size_t kk = static_cast<size_t>(k0 + (b & 1)), ll = static_cast<size_t>(l0 + (b >> 1));
+      stride[b] = om.ni[kk];
+      base[b] = om.pj[ll] * om.NI + om.nj[ll] * om.pi[kk] - om.i0[kk] - stride[b] * om.j0[ll];
+    }
+  }
   for (int n = 0; n < 4; ++n) {
     const TransgraphSubArray& sa =
         tb.at(static_cast<int32_t>(i + (n & 1)), static_cast<int32_t>(j + (n >> 1)));
     const int64_t kk = k - sa.k_lo, ll = l - sa.l_lo;
     if (kk < 0 || ll < 0 || kk + 1 >= sa.nk || ll + 1 >= sa.nl) return false;
-    const int64_t o = sa.offset + kk + sa.nk * ll;  // o, o + 1, o + nk, o + nk + 1 (eq. 3.15)
-    const double o00 = values(o), o10 = values(o + 1), o01 = values(o + sa.nk), o11 = values(o + sa.nk + 1);
+    double o00, o10, o01, o11;  // the cell's corners (eq. 3.15)
+    if constexpr (kLayout == TransgraphLayout::kOffsetMajor) {
+      const int64_t ii = i + (n & 1), jj = j + (n >> 1);
+      o00 = values(base[0] + ii + stride[0] * jj), o10 = values(base[1] + ii + stride[1] * jj);
+      o01 = values(base[2] + ii + stride[2] * jj), o11 = values(base[3] + ii + stride[3] * jj);
+    } else if constexpr (kLayout == TransgraphLayout::kNaive) {
+      const int64_t o = sa.offset + kk + sa.nk * ll;  // o, o + 1, o + nk, o + nk + 1
+      o00 = values(o), o10 = values(o + 1), o01 = values(o + sa.nk), o11 = values(o + sa.nk + 1);
+    } else {  // rows ll and ll + 1: the same band of 4 unless ll is its last row
+      const int64_t band = ll & ~int64_t{3}, w = std::min<int64_t>(4, sa.nl - band);
+      const int64_t o = sa.offset + band * sa.nk + kk * w + (ll & 3);
+      o00 = values(o), o10 = values(o + w);
+      if ((ll & 3) != 3) {
+        o01 = values(o + 1), o11 = values(o + w + 1);
+      } else {
+        const int64_t w1 = std::min<int64_t>(4, sa.nl - band - 4);
+        const int64_t o1 = sa.offset + (band + 4) * sa.nk + kk * w1;
+        o01 = values(o1), o11 = values(o1 + w1);
+      }
+    }
     const double p0 = C * (o10 - o00) + o00, p1 = C * (o11 - o01) + o01;  // eq. 3.10 form
     g[n] = D * (p1 - p0) + p0;
     gc[n] = D * ((o11 - o01) - (o10 - o00)) + (o10 - o00);
@@ -301,8 +387,8 @@ bool interpolate_values(const TransgraphTable& tb, const Values& values, double 
     const double r0 = A * (g[1] - g[0]) + g[0], r1 = A * (g[3] - g[2]) + g[2];
     const double f_A = B * ((g[3] - g[2]) - (g[1] - g[0])) + (g[1] - g[0]);
     const double f_B = r1 - r0;
-    const double f_s = f_A / ds_mm, f_t = f_B / ds_mm;
-    const double f_a = bilerp(gc) / dc_mm, f_b = bilerp(gd) / dc_mm;
+    const double f_s = f_A * inv_ds, f_t = f_B * inv_ds;
+    const double f_a = bilerp(gc) * inv_dc, f_b = bilerp(gd) * inv_dc;
     // a = u - s, b = v - t: dU/ds = f_s - f_a, dU/dt = f_t - f_b, dU/du = f_a, dU/dv = f_b.
     grad[0] = f_s - f_a;
     grad[1] = f_t - f_b;
@@ -334,6 +420,23 @@ TransgraphTable::SegmentClass TransgraphTable::classify_segment(const Vec3& a_tg
   return kPartial;
 }
 
+double TransgraphTable::path_length_mm(const Vec3& a_tg, const Vec3& b_tg) const {
+  const Vec3 a = T_idx_tg * a_tg, d = T_idx_tg.linear() * (b_tg - a_tg);
+  double t_in = 0.0, t_out = 1.0;
+  for (int ax = 0; ax < 3; ++ax) {
+    const double lo = -L_pad, hi = static_cast<double>(dims[ax]) - 1.0 + L_pad;
+    if (std::abs(d[ax]) < 1e-300) {
+      if (!(a[ax] > lo && a[ax] < hi)) return 0.0;
+      continue;
+    }
+    double t0 = (lo - a[ax]) / d[ax], t1 = (hi - a[ax]) / d[ax];
+    if (t0 > t1) std::swap(t0, t1);
+    t_in = std::max(t_in, t0);
+    t_out = std::min(t_out, t1);
+  }
+  return t_out > t_in ? (t_out - t_in) * (b_tg - a_tg).norm() : 0.0;
+}
+
 const TransgraphTable& Transgraph::table_for(const std::string& imager) const {
   for (const auto& t : tables)
     if (t.imager == imager) return t;
@@ -354,6 +457,9 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
   tb.imager = imager.name;
   tb.z_t_mm = st.z_t_mm;
   tb.dims = mu.dims;
+  if (!parse_transgraph_layout(st.layout, &tb.layout)) fail(what, "unknown layout \"" + st.layout + "\"");
+  tb.path_length = st.path_length;
+  tb.L_pad = st.integrator == "exact" ? 0.5 : 1.0;
 
   // Frame TG (header): at the nominal pose, expressed in CT.
   const Eigen::Isometry3d T_ct_w0 = st.nominal_pose.T_ct_w();
@@ -385,7 +491,7 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
 
   // Active region of C0 over the sampled poses (seed sec. 3.3.1).
   const std::vector<Pose> poses = sample_poses(st);
-  std::vector<Vec3> sources_tg;
+  std::vector<Vec3> sources_tg, det_corners_tg;
   Box2 vol_box, det_box;
   for (const Pose& pose : poses) {
     const Eigen::Isometry3d T_tg_w = tb.T_tg_ct * pose.T_ct_w();
@@ -396,8 +502,15 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
       const Vec3 p_w =
           imager.pixel_center_w((n & 1) ? imager.cols - 0.5 : -0.5, (n & 2) ? imager.rows - 0.5 : -0.5);
       det_box.add(project_to_c0(src, T_tg_w * p_w, what));
+      det_corners_tg.push_back(T_tg_w * p_w);
     }
   }
+  // Trimming to the detector needs it beyond C0 at every sampled pose (and the source before it).
+  bool trim = st.trim_to_detector;
+  double min_det_z = std::numeric_limits<double>::infinity();
+  for (const Vec3& c : det_corners_tg) min_det_z = std::min(min_det_z, c.z());
+  for (const Vec3& src : sources_tg) trim = trim && src.z() < 0;
+  trim = trim && min_det_z > 0;
   Eigen::Vector2d lo = vol_box.lo.cwiseMax(det_box.lo), hi = vol_box.hi.cwiseMin(det_box.hi);
   if (!(lo.x() < hi.x() && lo.y() < hi.y()))
     fail(what, "the volume's shadow misses the detector at every pose");
@@ -416,6 +529,7 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
   double min_abs_z = std::numeric_limits<double>::infinity();
   for (const Vec3& s : sources_tg) min_abs_z = std::min(min_abs_z, std::abs(s.z()));
   const double step_widen = tb.ds_mm * st.z_t_mm / min_abs_z;
+  const double det_step_widen = trim ? tb.ds_mm * st.z_t_mm / min_det_z : 0.0;  // the detector box's
   tb.sub.resize(static_cast<size_t>(tb.ns) * tb.nt);
   tbb::parallel_for(
       tbb::blocked_range<int64_t>(0, static_cast<int64_t>(tb.sub.size()), 64),
@@ -425,9 +539,25 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
           Box2 box;
           for (const Vec3& src : sources_tg)  // a = z_t (s - src_x) / (0 - src_z), alike b
             box.add(Eigen::Vector2d(s - src.x(), t - src.y()) * (st.z_t_mm / -src.z()));
+          TransgraphSubArray& sa = tb.sub[static_cast<size_t>(n)];
+          if (trim) {  // rays from (s, t, 0) to the detector corners: a = z_t (c_x - s) / c_z, alike b
+            Box2 det;
+            for (const Vec3& c : det_corners_tg)
+              det.add(Eigen::Vector2d(c.x() - s, c.y() - t) * (st.z_t_mm / c.z()));
+            // Each box widened by its own change over one C0 step (the source box below): the
+            // intersection of the widened boxes holds every ray of both neighbouring samples.
+            box.lo = box.lo.cwiseMax(det.lo - Eigen::Vector2d::Constant(det_step_widen - step_widen));
+            box.hi = box.hi.cwiseMin(det.hi + Eigen::Vector2d::Constant(det_step_widen - step_widen));
+            // The boxes do not meet even one C0 step away: no ray of the range passes here.
+            if (!(box.lo.x() <= box.hi.x() + 2 * step_widen && box.lo.y() <= box.hi.y() + 2 * step_widen)) {
+              sa = TransgraphSubArray{};
+              continue;
+            }
+            for (int ax = 0; ax < 2; ++ax)  // they nearly meet: keep the gap between them
+              if (box.lo[ax] > box.hi[ax]) std::swap(box.lo[ax], box.hi[ax]);
+          }
           const Eigen::Vector2d w = Eigen::Vector2d::Constant(step_widen) + 0.05 * (box.hi - box.lo);
           const Eigen::Vector2d a_lo = (box.lo - w) / tb.dc_mm, a_hi = (box.hi + w) / tb.dc_mm;
-          TransgraphSubArray& sa = tb.sub[static_cast<size_t>(n)];
           sa.k_lo = static_cast<int32_t>(std::floor(a_lo.x())) - 1;
           sa.l_lo = static_cast<int32_t>(std::floor(a_lo.y())) - 1;
           sa.nk = static_cast<int32_t>(std::ceil(a_hi.x())) + 1 - sa.k_lo + 1;
@@ -441,6 +571,7 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
   }
   tb.value_count = offset;
   plan.sample_count = offset;
+  if (tb.layout == TransgraphLayout::kOffsetMajor) index_offset_major(tb, what);
   return plan;
 }
 
@@ -482,10 +613,11 @@ void fill_sub_array(TransgraphTable& tb, const SampleIntegrator& si, const Eigen
                     int64_t n) {
   const TransgraphSubArray& sa = tb.sub[static_cast<size_t>(n)];
   const double s = tb.s_lo_mm + (n % tb.ns) * tb.ds_mm, t = tb.t_lo_mm + (n / tb.ns) * tb.ds_mm;
-  float* out = tb.owned_values.data() + (sa.offset - tb.value_lo);
+  const int32_t i = static_cast<int32_t>(n % tb.ns), j = static_cast<int32_t>(n / tb.ns);
+  float* out = tb.owned_values.data() - tb.value_lo;  // offset-major tables are never partial
   for (int32_t l = 0; l < sa.nl; ++l)
     for (int32_t k = 0; k < sa.nk; ++k)
-      out[k + static_cast<int64_t>(sa.nk) * l] =
+      out[transgraph_value_index(tb, i, j, k, l)] =
           static_cast<float>(si.value(tb, T_ct_tg, s, t, (sa.k_lo + k) * tb.dc_mm, (sa.l_lo + l) * tb.dc_mm));
 }
 
@@ -572,6 +704,104 @@ void encode_transgraph_values(TransgraphTable& tb, TransgraphValueType type) {
   tb.value_type = type;
 }
 
+void index_offset_major(TransgraphTable& tb, const std::string& what) {
+  const std::string why = ": the sub-array boxes are not separable into per-column and per-row ranges, which "
+                          "layout \"offset-major\" needs";
+  // Per column i the (k) range and per row j the (l) range, from the first non-empty record.
+  std::vector<std::array<int32_t, 2>> K(static_cast<size_t>(tb.ns), {0, 0}), L(static_cast<size_t>(tb.nt), {0, 0});
+  for (int32_t j = 0; j < tb.nt; ++j)
+    for (int32_t i = 0; i < tb.ns; ++i) {
+      const TransgraphSubArray& sa = tb.at(i, j);
+      if (sa.nk == 0 || sa.nl == 0) continue;
+      if (K[i][1] == 0) K[i] = {sa.k_lo, sa.nk};
+      if (L[j][1] == 0) L[j] = {sa.l_lo, sa.nl};
+    }
+  for (int32_t j = 0; j < tb.nt; ++j)
+    for (int32_t i = 0; i < tb.ns; ++i) {
+      const TransgraphSubArray& sa = tb.at(i, j);
+      const bool empty = sa.nk == 0 || sa.nl == 0;
+      if (empty != (K[i][1] == 0 || L[j][1] == 0) ||
+          (!empty && (sa.k_lo != K[i][0] || sa.nk != K[i][1] || sa.l_lo != L[j][0] || sa.nl != L[j][1])))
+        fail(what, "C0 sample (" + std::to_string(i) + ", " + std::to_string(j) + ")" + why);
+    }
+  // The samples storing each k (columns) and each l (rows): contiguous intervals.
+  auto invert = [&](const std::vector<std::array<int32_t, 2>>& R, int32_t* lo_out, std::vector<int32_t>& first,
+                    std::vector<int32_t>& count, const char* axis) {
+    int32_t lo = std::numeric_limits<int32_t>::max(), hi = std::numeric_limits<int32_t>::min();
+    for (const auto& r : R)
+      if (r[1] > 0) lo = std::min(lo, r[0]), hi = std::max(hi, r[0] + r[1]);
+    if (lo > hi) lo = hi = 0;
+    *lo_out = lo;
+    first.assign(static_cast<size_t>(hi - lo), 0);
+    count.assign(static_cast<size_t>(hi - lo), 0);
+    for (int32_t q = 0; q < static_cast<int32_t>(R.size()); ++q)
+      for (int32_t k = R[q][0]; k < R[q][0] + R[q][1]; ++k) {
+        const size_t kk = static_cast<size_t>(k - lo);
+        if (count[kk] == 0) first[kk] = q;
+        if (first[kk] + count[kk] != q)
+          fail(what, std::string("the C0 samples storing one ") + axis + " offset are not contiguous" + why);
+        ++count[kk];
+      }
+  };
+  TransgraphOffsetMajor& om = tb.om;
+  invert(K, &om.k_min, om.i0, om.ni, "a");
+  invert(L, &om.l_min, om.j0, om.nj, "b");
+  om.pi.assign(om.ni.size() + 1, 0);
+  om.pj.assign(om.nj.size() + 1, 0);
+  for (size_t k = 0; k < om.ni.size(); ++k) om.pi[k + 1] = om.pi[k] + om.ni[k];
+  for (size_t l = 0; l < om.nj.size(); ++l) om.pj[l + 1] = om.pj[l] + om.nj[l];
+  om.NI = om.pi.back();
+  if (om.NI * om.pj.back() != tb.value_count)
+    fail(what, "offset-major index does not cover the table's " + std::to_string(tb.value_count) + " values" + why);
+}
+
+int64_t transgraph_value_index(const TransgraphTable& tb, int32_t i, int32_t j, int64_t kk, int64_t ll) {
+  const TransgraphSubArray& sa = tb.at(i, j);
+  if (tb.layout == TransgraphLayout::kOffsetMajor) return tb.om.index(i, j, sa.k_lo + kk, sa.l_lo + ll);
+  return transgraph_value_index(sa, tb.layout, kk, ll);
+}
+
+TransgraphTable relayout_transgraph(const TransgraphTable& in, TransgraphLayout layout) {
+  DRRLAB_CHECK(!in.partial, "relayout_transgraph needs a complete table");
+  TransgraphTable out = in;
+  out.layout = layout;
+  const bool f32 = in.value_type == TransgraphValueType::kFloat32;
+  out.owned_values.clear();
+  out.owned_values16.clear();
+  if (f32)
+    out.owned_values.resize(static_cast<size_t>(in.value_count));
+  else
+    out.owned_values16.resize(static_cast<size_t>(in.value_count));
+  if (layout == TransgraphLayout::kOffsetMajor) index_offset_major(out, "relayout_transgraph");
+  for (int32_t j = 0; j < in.nt; ++j)
+    for (int32_t i = 0; i < in.ns; ++i) {
+      const TransgraphSubArray& sa = in.at(i, j);
+      for (int32_t l = 0; l < sa.nl; ++l)
+        for (int32_t k = 0; k < sa.nk; ++k) {
+          const auto from = static_cast<size_t>(transgraph_value_index(in, i, j, k, l));
+          const auto to = static_cast<size_t>(transgraph_value_index(out, i, j, k, l));
+          if (f32)
+            out.owned_values[to] = in.values[from];
+          else
+            out.owned_values16[to] = in.values16[from];
+        }
+    }
+  out.values = f32 ? out.owned_values.data() : nullptr;
+  out.values16 = f32 ? nullptr : out.owned_values16.data();
+  return out;
+}
+
+TransgraphTable convert_transgraph_values(const TransgraphTable& in, TransgraphValueType type) {
+  DRRLAB_CHECK(!in.partial && in.value_type == TransgraphValueType::kFloat32,
+               "convert_transgraph_values needs a complete float32 table");
+  TransgraphTable out = in;
+  out.owned_values16.clear();
+  out.owned_values.assign(in.values, in.values + in.value_count);
+  out.values = out.owned_values.data();
+  encode_transgraph_values(out, type);
+  return out;
+}
+
 Transgraph build_transgraph(const Volume& mu, const std::vector<Imager>& imagers,
                             const TransgraphSettings& st, const TransgraphBuildOptions& options) {
   const bool sharded = options.shard_count > 0;
@@ -593,6 +823,10 @@ Transgraph build_transgraph(const Volume& mu, const std::vector<Imager>& imagers
   int64_t total = 0, table_bytes = 0, largest = 0;
   for (const auto& im : imagers) {
     plans.push_back(plan_transgraph(mu, im, st));
+    // A shard's slice of an offset-major table is filled in naive order (its C0 rows are then one
+    // run of values); the merge re-orders the whole table (merge_transgraph_shards).
+    if (sharded && plans.back().table.layout == TransgraphLayout::kOffsetMajor)
+      plans.back().table.layout = TransgraphLayout::kNaive;
     const TransgraphTable& tb = plans.back().table;
     rows.push_back(sharded ? transgraph_shard_rows(tb.nt, options.shard_index, options.shard_count)
                            : std::array<int32_t, 2>{0, tb.nt});
@@ -689,28 +923,45 @@ Image TransgraphRenderer::render(const Imager& imager, const Pose& pose, const R
   return render_table(tg_.table_for(imager.name), imager, pose, request, stats);
 }
 
+void TransgraphRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                                     Image& out, RenderStats* stats) const {
+  render_table_into(tg_.table_for(imager.name), imager, pose, request, out, stats);
+}
+
 Image TransgraphRenderer::render_table(const TransgraphTable& tb, const Imager& imager, const Pose& pose,
                                        const RenderRequest& request, RenderStats* stats) const {
+  Image image;
+  render_table_into(tb, imager, pose, request, image, stats);
+  return image;
+}
+
+void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imager& imager, const Pose& pose,
+                                           const RenderRequest& request, Image& image, RenderStats* stats) const {
   if (tb.partial || tg_.shard_count > 0)
     fail("transgraph", "the Transgraph of imager \"" + tb.imager +
                            "\" is one shard of a distributed build (C0 rows [" + std::to_string(tb.row_lo) +
                            ", " + std::to_string(tb.row_hi) +
                            ") only): assemble the shards with `drrlab transgraph merge` before rendering");
-  if (request.want_L)
-    fail("render.channels", "the Transgraph stores no path lengths: channel \"L\" is not available");
+  if (request.want_L && !tb.path_length)
+    fail("render.channels",
+         "channel \"L\" (needed by \"L\" and by attenuation.mu_air_per_mm != 0): the Transgraph of imager \"" +
+             tb.imager + "\" was built without transgraph.path_length: true");
   pose.validate("pose");
   const int W = imager.cols, H = imager.rows;
-  Image image(W, H);
   const auto names = pose.parameter_names();
   const size_t P = request.derivatives ? names.size() : 0;
-  if (request.want_U) image.add_channel("U");
-  for (size_t n = 0; n < P; ++n) image.add_channel("dU/d" + names[n]);
-  image.add_channel("valid");
+  std::vector<std::string> channel_names;
+  if (request.want_U) channel_names.push_back("U");
+  if (request.want_L) channel_names.push_back("L");
+  for (size_t n = 0; n < P; ++n) channel_names.push_back("dU/d" + names[n]);
+  channel_names.push_back("valid");
+  image.reset(W, H, channel_names);  // every pixel of every channel is written below
   // Pointers only once every channel exists (adding one may move the others).
-  std::vector<double>* U_ch = request.want_U ? image.find("U") : nullptr;
-  std::vector<std::vector<double>*> dU_ch;
-  for (size_t n = 0; n < P; ++n) dU_ch.push_back(image.find("dU/d" + names[n]));
-  std::vector<double>& valid_ch = *image.find("valid");
+  double* U_ch = request.want_U ? image.find("U")->data() : nullptr;
+  double* L_ch = request.want_L ? image.find("L")->data() : nullptr;
+  std::vector<double*> dU_ch;
+  for (size_t n = 0; n < P; ++n) dU_ch.push_back(image.find("dU/d" + names[n])->data());
+  double* valid_ch = image.find("valid")->data();
 
   const Eigen::Isometry3d T_tg_w = tb.T_tg_ct * pose.T_ct_w();
   const Mat3 R_tg_ct = tb.T_tg_ct.linear();
@@ -718,39 +969,89 @@ Image TransgraphRenderer::render_table(const TransgraphTable& tb, const Imager& 
   const Vec3 p0 = T_tg_w * imager.source_w_mm;
   std::vector<Vec3> dp0(P);
   for (size_t n = 0; n < P; ++n) dp0[n] = R_tg_ct * jac.dp_ct(n, imager.source_w_mm);
+  // Pixel centres are affine in (col, row): in TG p3 = e0 + col eu + row ev, and in the index frame of
+  // the support box x3 = x0 + col xu + row xv (classify_segment, per pixel without matrix products).
+  const Vec3 e0 = T_tg_w * imager.pixel_center_w(0, 0);
+  const Vec3 eu = T_tg_w.linear() * (imager.du_mm * imager.u_w), ev = T_tg_w.linear() * (imager.dv_mm * imager.v_w);
+  const Mat3 A_idx = tb.T_idx_tg.linear();
+  const Vec3 xs = tb.T_idx_tg * p0, x0 = tb.T_idx_tg * e0, xu = A_idx * eu, xv = A_idx * ev;
+  const double box_hi[3] = {static_cast<double>(tb.dims[0]), static_cast<double>(tb.dims[1]),
+                            static_cast<double>(tb.dims[2])};
+  // The pixel end's derivative in TG, dd_n = R_tg_ct dp_ct(n, p3_w) - dp0_n, is affine in (col, row) too:
+  // dd_n = D0_n + col Du_n + row Dv_n.
+  std::vector<Vec3> D0(P), Du(P), Dv(P);
+  for (size_t n = 0; n < P; ++n) {
+    D0[n] = R_tg_ct * jac.dp_ct(n, imager.pixel_center_w(0, 0)) - dp0[n];
+    Du[n] = R_tg_ct * (jac.dR[n] * (imager.du_mm * imager.u_w));
+    Dv[n] = R_tg_ct * (jac.dR[n] * (imager.dv_mm * imager.v_w));
+  }
+  const double inv_ds = 1.0 / tb.ds_mm, inv_dc = 1.0 / tb.dc_mm;
+  std::vector<double> dJ(12 * P);
+  for (size_t n = 0; n < P; ++n)
+    for (int c = 0; c < 3; ++c) {
+      dJ[12 * n + c] = D0[n][c];
+      dJ[12 * n + 3 + c] = Du[n][c];
+      dJ[12 * n + 6 + c] = Dv[n][c];
+      dJ[12 * n + 9 + c] = dp0[n][c];
+    }
 
-  // Templated on the value type (with_values): no per-sample branch on it.
-  with_values(tb, [&](const auto& values) {
+  // Templated on the value type and layout (with_table): no per-sample branch on them.
+  with_table(tb, [&](const auto& values, auto layout_tag) {
+    constexpr TransgraphLayout kLayout = decltype(layout_tag)::value;
     tbb::parallel_for(tbb::blocked_range2d<int>(0, H, 8, 0, W, 64), [&](const tbb::blocked_range2d<int>& r) {
       for (int row = r.rows().begin(); row < r.rows().end(); ++row)
         for (int col = r.cols().begin(); col < r.cols().end(); ++col) {
           const size_t px = static_cast<size_t>(row) * W + col;
-          const Vec3 p3_w = imager.pixel_center_w(col, row);
-          const Vec3 p3 = T_tg_w * p3_w;
+          const Vec3 p3 = e0 + col * eu + row * ev;
           const Vec3 d = p3 - p0;
-          double U = 0, grad[4] = {0, 0, 0, 0};
-          bool valid = false;
-          const auto cls = tb.classify_segment(p0, p3);
-          if (cls == TransgraphTable::kMisses) {
-            valid = std::isfinite(d.squaredNorm());
-          } else if (cls == TransgraphTable::kThrough && std::abs(d.z()) >= kParallelLimit * d.norm()) {
-            // eq. 3.33 and 3.35: lambda at z = 0 and z = z_t; eq. 3.36-3.37: the crossings.
-            const double lam0 = -p0.z() / d.z(), lam1 = (tb.z_t_mm - p0.z()) / d.z();
-            const Vec3 q0 = p0 + lam0 * d, q1 = p0 + lam1 * d;
-            valid = interpolate_values(tb, values, q0.x(), q0.y(), q1.x(), q1.y(), &U, P ? grad : nullptr);
-            if (valid && P) {
-              for (size_t n = 0; n < P; ++n) {
-                const Vec3 dd = R_tg_ct * jac.dp_ct(n, p3_w) - dp0[n];
-                const double dlam0 = (-dp0[n].z() - lam0 * dd.z()) / d.z();
-                const double dlam1 = (-dp0[n].z() - lam1 * dd.z()) / d.z();
-                const Vec3 dq0 = dp0[n] + dlam0 * d + lam0 * dd, dq1 = dp0[n] + dlam1 * d + lam1 * dd;
-                (*dU_ch[n])[px] =
-                    grad[0] * dq0.x() + grad[1] * dq0.y() + grad[2] * dq1.x() + grad[3] * dq1.y();
-              }
+          double U = 0, L = 0, grad[4] = {0, 0, 0, 0};
+          bool valid = false, has_dU = false;
+          // classify_segment on x(t) = xs + t (x3 - xs), support (-1, n) per axis.
+          const Vec3 dx = (x0 + col * xu + row * xv) - xs;
+          double t_in = -std::numeric_limits<double>::infinity(), t_out = std::numeric_limits<double>::infinity();
+          bool misses = false;
+          for (int ax = 0; ax < 3; ++ax) {
+            if (std::abs(dx[ax]) < 1e-300) {
+              misses = misses || !(xs[ax] > -1.0 && xs[ax] < box_hi[ax]);
+              continue;
             }
+            const double inv = 1.0 / dx[ax];
+            double t0 = (-1.0 - xs[ax]) * inv, t1 = (box_hi[ax] - xs[ax]) * inv;
+            if (t0 > t1) std::swap(t0, t1);
+            t_in = std::max(t_in, t0);
+            t_out = std::min(t_out, t1);
+          }
+          misses = misses || !(t_in < t_out) || t_out <= 0.0 || t_in >= 1.0;
+          if (misses) {
+            valid = std::isfinite(d.squaredNorm());
+          } else if (t_in >= 0.0 && t_out <= 1.0 && std::abs(d.z()) >= kParallelLimit * d.norm()) {
+            // eq. 3.33 and 3.35: lambda at z = 0 and z = z_t; eq. 3.36-3.37: the crossings.
+            const double inv_dz = 1.0 / d.z();
+            const double lam0 = -p0.z() * inv_dz, lam1 = (tb.z_t_mm - p0.z()) * inv_dz;
+            const Vec3 q0 = p0 + lam0 * d, q1 = p0 + lam1 * d;
+            valid = interpolate_values<kLayout>(tb, values, q0.x(), q0.y(), q1.x(), q1.y(), &U,
+                                                P ? grad : nullptr, inv_ds, inv_dc);
+            if (valid && P) {
+              // Per parameter (plain doubles: this runs 6 or 7 times a pixel):
+              // dq = dp0 + dlam d + lam dd, dU = grad . (dq0.xy, dq1.xy).
+              for (size_t n = 0; n < P; ++n) {
+                const double* J = dJ.data() + 12 * n;  // D0 xyz, Du xyz, Dv xyz, dp0 xyz
+                const double ddx = J[0] + col * J[3] + row * J[6], ddy = J[1] + col * J[4] + row * J[7],
+                             ddz = J[2] + col * J[5] + row * J[8];
+                const double dlam0 = (-J[11] - lam0 * ddz) * inv_dz, dlam1 = (-J[11] - lam1 * ddz) * inv_dz;
+                const double dq0x = J[9] + dlam0 * d.x() + lam0 * ddx, dq0y = J[10] + dlam0 * d.y() + lam0 * ddy;
+                const double dq1x = J[9] + dlam1 * d.x() + lam1 * ddx, dq1y = J[10] + dlam1 * d.y() + lam1 * ddy;
+                dU_ch[n][px] = grad[0] * dq0x + grad[1] * dq0y + grad[2] * dq1x + grad[3] * dq1y;
+              }
+              has_dU = true;
+            }
+            if (valid && L_ch) L = tb.path_length_mm(p0, p3);
             if (!valid) U = 0;
           }
-          if (U_ch) (*U_ch)[px] = U;
+          if (U_ch) U_ch[px] = U;
+          if (L_ch) L_ch[px] = L;
+          if (!has_dU)
+            for (size_t n = 0; n < P; ++n) dU_ch[n][px] = 0.0;
           valid_ch[px] = valid ? 1.0 : 0.0;
         }
       const int64_t count = static_cast<int64_t>(r.rows().size()) * r.cols().size();
@@ -758,7 +1059,6 @@ Image TransgraphRenderer::render_table(const TransgraphTable& tb, const Imager& 
       if (request.progress) request.progress->add(count);
     });
   });
-  return image;
 }
 
 }  // namespace drrlab
@@ -821,7 +1121,10 @@ json settings_json(const TransgraphSettings& st) {
           {"value_type", st.value_type},
           {"c0_spacing_mm", st.c0_spacing_mm},
           {"c1_spacing_mm", st.c1_spacing_mm},
-          {"pose_samples", st.pose_samples}};
+          {"pose_samples", st.pose_samples},
+          {"layout", st.layout},
+          {"path_length", st.path_length},
+          {"trim_to_detector", st.trim_to_detector}};
 }
 
 bool close_json(const json& a, const json& b) {
@@ -851,7 +1154,8 @@ struct Mapping {
 };
 
 // Maps and checks a file; returns the mapping, the header and the data offset.
-std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* header, size_t* data_offset) {
+std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* header, size_t* data_offset,
+                                     uint32_t* version_out = nullptr) {
   const std::string file = path.string();
   const int fd = ::open(file.c_str(), O_RDONLY);
   if (fd < 0) fail(file, "cannot open the Transgraph file");
@@ -873,9 +1177,10 @@ std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* he
   if (std::memcmp(p, kMagic, 8) != 0) fail(file, "not a Transgraph file (bad magic)");
   uint32_t version;
   std::memcpy(&version, p + 8, 4);
-  if (version != kTransgraphFileVersion)
-    fail(file, "Transgraph file version " + std::to_string(version) + ", this build reads version " +
+  if (version != kTransgraphFileVersion && version != 1)
+    fail(file, "Transgraph file version " + std::to_string(version) + ", this build reads versions 1 and " +
                    std::to_string(kTransgraphFileVersion));
+  if (version_out) *version_out = version;
   uint64_t header_len;
   std::memcpy(&header_len, p + 16, 8);
   if (header_len > m->size - 32) fail(file, "truncated Transgraph file (header runs past the end)");
@@ -1003,6 +1308,11 @@ std::string full_header_text(const Transgraph& tg, const std::vector<Imager>& im
                            {"dc", tb.dc_mm},
                            {"dims", tb.dims},
                            {"value_count", tb.value_count},
+                           // A shard's slice may be filled in another order (build_transgraph): the
+                           // complete file's layout is the settings'.
+                           {"layout", tb.partial ? tg.settings.layout : to_string(tb.layout)},
+                           {"path_length", tb.path_length},
+                           {"L_pad", tb.L_pad},
                            {"value_type", tb.partial ? tg.settings.value_type : to_string(tb.value_type)}});
   }
   return h.dump();
@@ -1072,6 +1382,9 @@ void write_shard(const std::filesystem::path& path, const Transgraph& tg, const 
                            {"ns", tb.ns},
                            {"nt", tb.nt},
                            {"value_count", tb.value_count},
+                           {"layout", to_string(tb.layout)},
+                           {"path_length", tb.path_length},
+                           {"L_pad", tb.L_pad},
                            {"rows", {tb.row_lo, tb.row_hi}},
                            {"values", {tb.value_lo, tb.value_hi}}});
   HashedFileWriter w(path);
@@ -1106,7 +1419,11 @@ ShardFile read_shard(const std::filesystem::path& path) {
   const std::string& file = sf.file;
   json h;
   size_t off;
-  sf.mapping = map_checked(path, &h, &off);
+  uint32_t version = 0;
+  sf.mapping = map_checked(path, &h, &off, &version);
+  if (version != kTransgraphFileVersion)
+    fail(file, "Transgraph shard file version " + std::to_string(version) + ", this build merges version " +
+                   std::to_string(kTransgraphFileVersion) + " shards only (rebuild the shards)");
   const auto* base = static_cast<const unsigned char*>(sf.mapping->addr);
   const size_t end = sf.mapping->size - 8;
   const std::string format =
@@ -1282,9 +1599,42 @@ int32_t merge_transgraph_shards(const std::filesystem::path& out,
   w.head(with_quantisation(first.header_text, q));
   for (size_t t = 0; t < first.tables.size(); ++t) {
     w.put(first.tables[t].records, first.tables[t].records_bytes);
-    for (int32_t i = 0; i < N; ++i) {
-      const ShardFile::Table& part = sf[static_cast<size_t>(by_index[static_cast<size_t>(i)])].tables[t];
-      put_values(w, types[t], part.values, part.values_bytes / sizeof(float), q[t][0], q[t][1]);
+    const json& ft = full.at("tables").at(t);
+    if (ft.value("layout", std::string()) == "offset-major") {
+      // The shards hold C0 rows in naive order: the whole table, re-ordered (header "Value layouts").
+      TransgraphTable tb;
+      tb.ns = ft.at("ns").get<int32_t>();
+      tb.nt = ft.at("nt").get<int32_t>();
+      tb.value_count = ft.at("value_count").get<int64_t>();
+      tb.sub.resize(static_cast<size_t>(tb.ns) * static_cast<size_t>(tb.nt));
+      if (first.tables[t].records_bytes != tb.sub.size() * 24)
+        fail(first.file, shard_name(first) + ": sub-array table size does not match its header");
+      for (size_t n = 0; n < tb.sub.size(); ++n) {
+        const unsigned char* r = first.tables[t].records + 24 * n;
+        std::memcpy(&tb.sub[n].k_lo, r, 4);
+        std::memcpy(&tb.sub[n].l_lo, r + 4, 4);
+        std::memcpy(&tb.sub[n].nk, r + 8, 4);
+        std::memcpy(&tb.sub[n].nl, r + 12, 4);
+        std::memcpy(&tb.sub[n].offset, r + 16, 8);
+      }
+      tb.owned_values.reserve(static_cast<size_t>(tb.value_count));
+      for (int32_t i = 0; i < N; ++i) {
+        const ShardFile::Table& part = sf[static_cast<size_t>(by_index[static_cast<size_t>(i)])].tables[t];
+        const size_t at = tb.owned_values.size(), n = part.values_bytes / sizeof(float);
+        tb.owned_values.resize(at + n);
+        if (n) std::memcpy(tb.owned_values.data() + at, part.values, n * sizeof(float));
+      }
+      if (static_cast<int64_t>(tb.owned_values.size()) != tb.value_count)
+        fail(out_file, "transgraph merge: the shards' values do not add up to the table's");
+      tb.values = tb.owned_values.data();
+      const TransgraphTable om = relayout_transgraph(tb, TransgraphLayout::kOffsetMajor);
+      put_values(w, types[t], reinterpret_cast<const unsigned char*>(om.values), om.owned_values.size(), q[t][0],
+                 q[t][1]);
+    } else {
+      for (int32_t i = 0; i < N; ++i) {
+        const ShardFile::Table& part = sf[static_cast<size_t>(by_index[static_cast<size_t>(i)])].tables[t];
+        put_values(w, types[t], part.values, part.values_bytes / sizeof(float), q[t][0], q[t][1]);
+      }
     }
     w.pad8();
   }
@@ -1303,7 +1653,8 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
   const std::string file = path.string();
   json h;
   size_t off;
-  auto m = map_checked(path, &h, &off);
+  uint32_t version = 0;
+  auto m = map_checked(path, &h, &off, &version);
   const auto* base = static_cast<const unsigned char*>(m->addr);
   const size_t end = m->size - 8;
   const std::string format =
@@ -1327,6 +1678,8 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
     tg.settings.value_type = st.at("value_type").get<std::string>();
     tg.settings.pose_range = st.at("pose_range").get<std::vector<std::array<double, 2>>>();
     tg.settings.nominal_pose.values = st.at("nominal_pose").at("values").get<std::vector<double>>();
+    tg.settings.layout = st.value("layout", std::string("naive"));
+    tg.settings.path_length = st.value("path_length", false);
     for (const json& t : h.at("tables")) {
       TransgraphTable tb;
       tb.imager = t.at("imager").at("name").get<std::string>();
@@ -1341,6 +1694,16 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
       tb.nt = t.at("nt").get<int32_t>();
       tb.dims = t.at("dims").get<std::array<int64_t, 3>>();
       tb.value_count = t.at("value_count").get<int64_t>();
+      if (version >= 2) {  // version 1: naive, no path length
+        const std::string layout = t.at("layout").get<std::string>();
+        if (!parse_transgraph_layout(layout, &tb.layout))
+          fail(file, "unknown Transgraph layout \"" + layout + "\" of imager \"" + tb.imager +
+                         "\" (this build reads offset-major, blocked and naive)");
+        tb.path_length = t.at("path_length").get<bool>();
+        tb.L_pad = t.at("L_pad").get<double>();
+        if (!(tb.L_pad == 0.5 || tb.L_pad == 1.0))
+          fail(file, "corrupt Transgraph header (L_pad of imager \"" + tb.imager + "\")");
+      }
       const std::string type_name = t.at("value_type").get<std::string>();
       if (!parse_transgraph_value_type(type_name, &tb.value_type) || type_name == "quantized16")
         fail(file, "unknown Transgraph value type \"" + type_name + "\" of imager \"" + tb.imager +
@@ -1369,6 +1732,7 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
           fail(file, "corrupt Transgraph sub-array table (entry " + std::to_string(n) + ")");
       }
       off += n_sub * 24;
+      if (tb.layout == TransgraphLayout::kOffsetMajor) index_offset_major(tb, file);
       const size_t value_bytes = static_cast<size_t>(tb.value_count) * transgraph_value_bytes(tb.value_type);
       if (off + value_bytes > end) fail(file, "truncated Transgraph file (values)");
       if (tb.value_type == TransgraphValueType::kFloat32)  // mapped in place (offsets are 8-aligned)
@@ -1417,6 +1781,14 @@ class OwningTransgraphRenderer : private TransgraphHolder, public TransgraphRend
 std::unique_ptr<Renderer> make_transgraph_renderer(const Scene& scene, const Volume& mu) {
   auto tg = std::make_unique<Transgraph>(read_transgraph(scene.render.transgraph));
   check_transgraph_matches(*tg, scene.render.transgraph, scene.imagers, mu);
+  const bool want_L = scene.render.wants("L"), air = scene.mu_air_per_mm != 0.0;
+  if (want_L || air)
+    for (const auto& tb : tg->tables)
+      if (!tb.path_length)
+        fail(scene.render.transgraph.string(),
+             std::string(want_L ? "render.channels \"L\"" : "attenuation.mu_air_per_mm != 0") +
+                 " needs path lengths, but the Transgraph of imager \"" + tb.imager +
+                 "\" was built without transgraph.path_length: true (rebuild it with it)");
   return std::make_unique<OwningTransgraphRenderer>(std::move(tg));
 }
 

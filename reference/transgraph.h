@@ -40,8 +40,34 @@
 //   TG; the rectangle of C0 is the bounding box of the projections (from the source) of the
 //   corners of the trilinear support box of the volume, intersected with the bounding box of
 //   the detector's projection, plus a margin (2 ds + 5%). For each C0 sample the (a, b) box
-//   covers the rays from every sampled source through it, widened by the change of (a, b)
-//   over one C0 step, 5% and one sample on each side (interpolation neighbours).
+//   covers the rays from every sampled source through it, intersected with the rays from it to
+//   every sampled pose's detector (the bounding box of the four detector corners seen from the
+//   sample, over the sampled poses: rays through the sample that land beside the detector at
+//   every pose are not stored), then widened by the change of (a, b) over one C0 step, 5% and one
+//   sample on each side (interpolation neighbours). Both boxes are bounding boxes of positions
+//   that move monotonically across the pose range (sources, detector corners), so the extremes
+//   are at sampled corners of the range; a C0 sample whose two boxes do not meet stores nothing.
+//
+// Value layouts (transgraph.layout; recorded in the file header)
+//   naive    the straightforward 2D array of 2D arrays: sub-arrays in C0 order (i fastest), each
+//            row-major in (k, l), k fastest: value (k, l) at offset + k + nk l.
+//   blocked  sub-arrays in the same C0 order; inside each, bands of 4 rows in l, each
+//            band stored k-major with its (up to) 4 values of l contiguous: value (k, l) at
+//            offset + 4 floor(l/4) nk + k w + (l mod 4), w = min(4, nl - 4 floor(l/4)) (no padding,
+//            same size). The 2 x 2 (a, b) cell of a lookup is then one run of 4 values (k, l..l+1
+//            and k+1, l..l+1 within 2 w values) in 3 of 4 cases, instead of two rows nk apart.
+//   offset-major  (default: the fastest measured, drrlab bench transgraph) the other nesting
+//            (the seed's future work: object-order indexing, locality of reference): a 2D array over the C1
+//            offset (k, l) of 2D arrays over C0 (i, j), i fastest. The planner's (a, b) boxes are
+//            separable, [k_lo(i), k_lo(i) + nk(i)) x [l_lo(j), l_lo(j) + nl(j)) (the box of a C0
+//            sample bounds rays from sources or to detector corners through it, whose a depends on s
+//            only and b on t only), so the C0 samples storing offset k are an interval of columns
+//            [i0(k), i0(k) + ni(k)) and those storing l an interval of rows [j0(l), j0(l) + nj(l)),
+//            and value (i, j, k, l) is at pj(l) NI + nj(l) pi(k) + (i - i0(k)) + ni(k) (j - j0(l))
+//            (pi, pj prefix sums of ni, nj; NI = sum of ni): the same values, no padding. A pixel's
+//            16 values are then four pairs of pairs (i, i + 1) in four C0 images, and neighbouring
+//            pixels (same or next (k, l), next i) walk those images in memory order. The index is
+//            rebuilt from the sub-array records on load (which are checked to be separable).
 //
 // Rendering
 //   Per pixel: the world segment at the pose is mapped to TG by T_tg_ct T_ct_w(gamma) and
@@ -52,11 +78,22 @@
 //   cell): then valid = 1 and U = f, else valid = 0 and U = 0 (never silently wrong). Derivatives:
 //   dU/dgamma_n = grad_(s,t,u,v) f . d(s,t,u,v)/dgamma_n, the latter from the TG endpoints' derivatives
 //   R_tg_ct (dR[n] (p_w - c) + dt[n]) (pose_jacobian, eq. 2.8-2.12; the seed's eq. 3.44-3.48 for the
-//   quaternion) through eq. 3.33-3.37. Channels: U (want_U), dU/d<parameter> (derivatives), valid. L is not
-//   stored. TBB tiles, one task per pixel, no shared accumulator: deterministic.
+//   quaternion) through eq. 3.33-3.37. Channels: U (want_U), L (want_L, Transgraphs built with
+//   transgraph.path_length only), dU/d<parameter> (derivatives), valid. TBB tiles, one task per pixel, no
+//   shared accumulator: deterministic.
+//
+// Path length (transgraph.path_length; seed sec. 3.3, eq. 3.3)
+//   L is the chord of the pixel's line inside the volume's support box: the trilinear support
+//   (-1, n) per index axis for the trilinear integrator, the voxel box [-1/2, n - 1/2] for the exact
+//   one (the L channel of the matching reference renderer). Deviation from the seed, which stores
+//   L beside each sample: the support box and T_idx_tg are in the header, so L is computed per pixel
+//   in closed form (slab intersection of the same segment), exactly, at no memory cost; an
+//   interpolated stored L would double the table and add interpolation error at the box edges. A
+//   Transgraph built without path_length refuses L (and so attenuation.mu_air_per_mm != 0).
 #pragma once
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <array>
 #include <bit>
 #include <cstdint>
@@ -79,6 +116,10 @@ namespace drrlab {
 //                (scale 0 when every value is equal: q = 0). Scale and offset are in the header.
 // The spelling "quantized16" is accepted and recorded as "quantised16".
 enum class TransgraphValueType : uint8_t { kFloat32, kFloat16, kQuantised16 };
+// Value layouts (header "Value layouts"). False for an unknown name.
+enum class TransgraphLayout : uint8_t { kNaive, kBlocked, kOffsetMajor };
+bool parse_transgraph_layout(const std::string& name, TransgraphLayout* layout);
+const char* to_string(TransgraphLayout layout);
 // False for an unknown name.
 bool parse_transgraph_value_type(const std::string& name, TransgraphValueType* type);
 const char* to_string(TransgraphValueType type);
@@ -88,7 +129,7 @@ inline size_t transgraph_value_bytes(TransgraphValueType type) {
 
 // binary16 -> binary32: exact for every bit pattern (subnormals, signed zeros, inf; NaN stays NaN
 // with its sign and payload shifted into the float's top payload bits).
-inline float half_to_float(uint16_t h) {
+[[gnu::always_inline]] inline float half_to_float(uint16_t h) {
   const uint32_t sign = static_cast<uint32_t>(h & 0x8000u) << 16;
   const uint32_t em = h & 0x7fffu;
   uint32_t bits;
@@ -143,13 +184,40 @@ struct TransgraphSettings {
   double c1_spacing_mm = 0.0;            // 0: z_t ds / R, R = half the support diagonal (one C1 step
                                          // moves the ray by at most ds inside the volume)
   int pose_samples = 3;
+  std::string layout = "offset-major";  // "offset-major", "blocked" or "naive" (header "Value layouts")
+  bool path_length = false;        // serve channel L (header "Path length")
+  // C1 boxes trimmed to the rays that land on the detector (header "Active region"). Not a scene
+  // field: false only to measure the trimming (bench).
+  bool trim_to_detector = true;
 };
 TransgraphSettings parse_transgraph_settings(const Scene& scene);
 
-// One sub-array: (a, b) index range and where its values start (row-major, a fastest).
+// One sub-array: (a, b) index range and where its values start (laid out per the table's layout).
 struct TransgraphSubArray {
   int32_t k_lo = 0, l_lo = 0, nk = 0, nl = 0;
   int64_t offset = 0;
+};
+
+// Index of value (kk, ll) (0 <= kk < nk, 0 <= ll < nl) of sub-array sa in a table of layout naive or
+// blocked (offset-major: TransgraphOffsetMajor::index).
+inline int64_t transgraph_value_index(const TransgraphSubArray& sa, TransgraphLayout layout, int64_t kk,
+                                      int64_t ll) {
+  if (layout == TransgraphLayout::kNaive) return sa.offset + kk + sa.nk * ll;
+  const int64_t band = ll & ~int64_t{3}, w = std::min<int64_t>(4, sa.nl - band);
+  return sa.offset + band * sa.nk + kk * w + (ll & 3);
+}
+
+// The index of an offset-major table (header "Value layouts"), derived from the sub-array records.
+struct TransgraphOffsetMajor {
+  int32_t k_min = 0, l_min = 0;     // the (a, b) index ranges [k_min, k_min + i0.size()) and alike l
+  std::vector<int32_t> i0, ni, j0, nj;  // per k - k_min: first C0 column and count; per l - l_min: rows
+  std::vector<int64_t> pi, pj;      // prefix sums of ni and nj
+  int64_t NI = 0;                   // sum of ni
+  // Value (i, j, k, l), k and l absolute; the caller checks that it is stored.
+  int64_t index(int64_t i, int64_t j, int64_t k, int64_t l) const {
+    const size_t kk = static_cast<size_t>(k - k_min), ll = static_cast<size_t>(l - l_min);
+    return pj[ll] * NI + nj[ll] * pi[kk] + (i - i0[kk]) + ni[kk] * (j - j0[ll]);
+  }
 };
 
 // The 4D table of one imager.
@@ -169,6 +237,14 @@ struct TransgraphTable {
   // a shard's slice (partial) is always float32 (it is converted when the shards are merged).
   TransgraphValueType value_type = TransgraphValueType::kFloat32;
   double value_scale = 0, value_offset = 0;  // quantised16: value = value_offset + value_scale q
+  // How each sub-array's values are ordered. Naive by default for tables made by hand; the planner
+  // sets the settings' layout.
+  TransgraphLayout layout = TransgraphLayout::kNaive;
+  TransgraphOffsetMajor om;  // layout offset-major only (index_offset_major)
+  // Channel L (header "Path length"): served when true, over the support box (-L_pad, n - 1 + L_pad)
+  // per index axis (L_pad 1: trilinear support, 0.5: exact caster's voxel box).
+  bool path_length = false;
+  double L_pad = 1.0;
   std::vector<float> owned_values;           // float32 values when built in memory
   const float* values = nullptr;             // float32: owned_values.data() or a file mapping
   std::vector<uint16_t> owned_values16;      // float16 / quantised16 values when built in memory
@@ -191,7 +267,21 @@ struct TransgraphTable {
   // stored whole-line integral is the segment's) or kPartial (an end lies inside the box).
   enum SegmentClass { kMisses, kThrough, kPartial };
   SegmentClass classify_segment(const Eigen::Vector3d& a_tg, const Eigen::Vector3d& b_tg) const;
+  // Length (mm) of the segment a -> b (TG) inside the box (-L_pad, n - 1 + L_pad) (header "Path length").
+  double path_length_mm(const Eigen::Vector3d& a_tg, const Eigen::Vector3d& b_tg) const;
 };
+
+// Builds tb.om from the sub-array records; throws (naming `what`) when they are not separable
+// into per-column (k) and per-row (l) ranges or a range's samples are not contiguous.
+void index_offset_major(TransgraphTable& tb, const std::string& what);
+// Index of value (kk, ll) of the sub-array of C0 sample (i, j), in any layout.
+int64_t transgraph_value_index(const TransgraphTable& tb, int32_t i, int32_t j, int64_t kk, int64_t ll);
+
+// The same table with its values re-ordered into `layout` (values bit-identical, owned in memory; a
+// complete table of any value type). Renders bit-identically (bench: layout timings).
+TransgraphTable relayout_transgraph(const TransgraphTable& table, TransgraphLayout layout);
+// A complete table's copy with its values converted to `type` (from float32; owned in memory).
+TransgraphTable convert_transgraph_values(const TransgraphTable& table, TransgraphValueType type);
 
 struct Transgraph {
   TransgraphSettings settings;
@@ -252,9 +342,13 @@ class TransgraphRenderer : public Renderer {
   std::string method() const override { return "transgraph"; }
   Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                RenderStats* stats = nullptr) const override;
-  // Renders with an explicit table (tests).
+  void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                   RenderStats* stats = nullptr) const override;
+  // Renders with an explicit table (tests, benchmarks).
   Image render_table(const TransgraphTable& table, const Imager& imager, const Pose& pose,
                      const RenderRequest& request, RenderStats* stats = nullptr) const;
+  void render_table_into(const TransgraphTable& table, const Imager& imager, const Pose& pose,
+                         const RenderRequest& request, Image& out, RenderStats* stats = nullptr) const;
 
  private:
   const Transgraph& tg_;
@@ -265,10 +359,11 @@ class TransgraphRenderer : public Renderer {
 namespace drrlab {
 
 // ---------------------------------------------------------------------------------
-// Files (version 1)
+// Files (version 2; version 1 files, written before layouts existed, are read as layout "naive"
+// without path length)
 //   "DRRLABTG" | uint32 version | uint32 0 | uint64 header bytes | header (JSON text: drrlab
 //   version, settings, per table its imager and volume geometry, T_tg_ct, grids, value type,
-//   value count) | zero padding to 8 bytes | per table: ns * nt sub-array records (int32 k_lo,
+//   value count, "layout", "path_length", "L_pad") | zero padding to 8 bytes | per table: ns * nt sub-array records (int32 k_lo,
 //   l_lo, nk, nl, int64 offset) then value_count values of the table's "value_type" (float32,
 //   float16 = IEEE binary16, quantised16 = uint16 with the table's "value_scale" and
 //   "value_offset" in the header) | uint64 FNV-1a 64 of every byte before it. An unknown value
@@ -276,9 +371,9 @@ namespace drrlab {
 //   mapping lives as long as the Transgraph). Anything wrong: one-line drrlab::Error naming
 //   the file.
 // ---------------------------------------------------------------------------------
-inline constexpr uint32_t kTransgraphFileVersion = 1;
+inline constexpr uint32_t kTransgraphFileVersion = 2;
 
-// Shard files (same container, version 1): header {"format": "drrlab transgraph shard",
+// Shard files (same container, version 2 only): header {"format": "drrlab transgraph shard",
 //   "drrlab_version", "shard": {"index", "count", "fingerprint"}, "volume_data_fnv1a",
 //   "transgraph_header" (the complete file's header text, verbatim), "tables": per table
 //   {"imager", "ns", "nt", "value_count", "rows": [lo, hi], "values": [lo, hi]}} | zero padding |

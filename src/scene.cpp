@@ -247,6 +247,10 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
       scene.mu_water_per_mm = number(*m, file, "attenuation.mu_water");
       if (!(scene.mu_water_per_mm > 0)) af.error_at("mu_water", "must be > 0");
     }
+    if (const json* m = af.optional("mu_air_per_mm")) {
+      scene.mu_air_per_mm = number(*m, file, "attenuation.mu_air_per_mm");
+      if (!(scene.mu_air_per_mm >= 0)) af.error_at("mu_air_per_mm", "must be >= 0 (1/mm)");
+    }
     af.finish();
   }
   const json& imagers = f.required("imagers");

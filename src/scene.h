@@ -10,6 +10,7 @@
 //   render.channels             may list "U", "L" and "fluence"
 //   render.fluence              {"f0": 1.0, "r0_mm": 1000.0} for eq. 3.7
 //   output.preview              {"path": "a.png", "channel": "U", "window": [lo, hi]}
+//   attenuation.mu_air_per_mm   attenuation of air outside the volume (default 0, >= 0)
 #pragma once
 
 #include <array>
@@ -69,6 +70,9 @@ struct Scene {
   VolumeSpec volume;
   AttenuationModel attenuation = AttenuationModel::HU;
   double mu_water_per_mm = 0.02;
+  // attenuation.mu_air_per_mm (addition, default 0): seed eq. 3.3, U += mu_air (|p3 - p0| - L) with L
+  // the renderer's path length inside the volume's support (reference/renderers.h render_scene).
+  double mu_air_per_mm = 0.0;
   std::vector<Imager> imagers;
   std::vector<Pose> poses;
   RenderSpec render;

@@ -269,3 +269,54 @@ TEST_F(CliBadInput, CompareMismatchedFiles) {
 
 }  // namespace
 }  // namespace drrlab
+
+namespace drrlab {
+namespace {
+
+// attenuation.mu_air_per_mm (seed eq. 3.3): U gains mu_air (|p3 - p0| - L), for every method that gives L.
+TEST(CliAirAttenuation, AddsMuAirTimesTheLengthOutsideTheVolume) {
+  const auto dir = test::scratch_dir();
+  const double mu_air = 1e-3;
+  for (const std::string method : {"exact", "trilinear", "sampled", "analytic"}) {
+    json j = phantom_scene((dir / (method + "_0.exr")).string());
+    j["render"]["method"] = method;
+    if (method == "analytic") j["volume"].erase("voxels"), j["volume"].erase("extent");
+    j["render"]["channels"] = {"U", "L"};
+    const auto r0 = run_cli("drr " + write_scene(dir, j, method + "_0.json").string() + " --quiet");
+    ASSERT_EQ(r0.exit_code, 0) << r0.output;
+    j["attenuation"] = {{"model", "mu"}, {"mu_air_per_mm", mu_air}};
+    j["output"]["path"] = (dir / (method + "_air.exr")).string();
+    j["render"]["channels"] = {"U"};  // L asked internally, not written
+    const auto r1 = run_cli("drr " + write_scene(dir, j, method + "_air.json").string() + " --quiet");
+    ASSERT_EQ(r1.exit_code, 0) << r1.output;
+    const auto a = read_exr(dir / (method + "_0.exr"));
+    const auto b = read_exr(dir / (method + "_air.exr"));
+    EXPECT_EQ(b[0].image.find("L"), nullptr) << method;
+    const auto& U0 = a[0].image.channel("U");
+    const auto& L = a[0].image.channel("L");
+    const auto& U1 = b[0].image.channel("U");
+    double worst = 0;
+    for (int r = 0; r < 20; ++r)
+      for (int c = 0; c < 24; ++c) {
+        const size_t px = static_cast<size_t>(r) * 24 + c;
+        const double len = std::sqrt(std::pow((c - 11.5) * 3, 2) + 800.0 * 800.0 + std::pow((r - 9.5) * 3, 2));
+        worst = std::max(worst, std::abs(U1[px] - (U0[px] + mu_air * (len - L[px]))));
+      }
+    EXPECT_LT(worst, 1e-5) << method;  // float32 EXR of U ~ 1
+  }
+}
+
+TEST(CliAirAttenuation, BadSettingsAreOneLineErrors) {
+  const auto dir = test::scratch_dir();
+  json j = phantom_scene((dir / "a.exr").string());
+  j["attenuation"] = {{"model", "mu"}, {"mu_air_per_mm", -1e-3}};
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"), "attenuation.mu_air_per_mm",
+                       dir, {"scene.json"});
+  j["attenuation"]["mu_air_per_mm"] = 1e-3;
+  j["render"] = {{"method", "trilinear"}, {"derivatives", true}};
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"), "attenuation.mu_air_per_mm",
+                       dir, {"scene.json"});
+}
+
+}  // namespace
+}  // namespace drrlab

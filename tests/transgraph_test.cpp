@@ -18,6 +18,7 @@
 
 #include "reference/exact_caster.h"
 #include "reference/phantom.h"
+#include "src/scene.h"
 #include "reference/trilinear.h"
 #include "src/error.h"
 #include "tests/test_util.h"
@@ -25,9 +26,11 @@
 namespace drrlab {
 namespace {
 
-// A hand-made 4 x 3 C0 grid whose sub-arrays have different (a, b) ranges, filled with f.
+// A hand-made 4 x 3 C0 grid whose sub-arrays have different (a, b) ranges, filled with f. Separable:
+// the (a) range depends on the column only and the (b) range on the row only, each shifting
+// monotonically (as the planner's; layout offset-major needs it).
 template <class F>
-TransgraphTable small_table(F f) {
+TransgraphTable small_table(F f, bool separable = false) {
   TransgraphTable tb;
   tb.ns = 4;
   tb.nt = 3;
@@ -40,10 +43,10 @@ TransgraphTable small_table(F f) {
   for (int j = 0; j < tb.nt; ++j)
     for (int i = 0; i < tb.ns; ++i) {
       TransgraphSubArray sa;
-      sa.k_lo = -3 - (i % 2);
+      sa.k_lo = separable ? -3 - i : -3 - (i % 2);
       sa.l_lo = -2 - j;
       sa.nk = 7 + i;
-      sa.nl = 6 + (i + j) % 3;
+      sa.nl = separable ? 6 + j % 3 : 6 + (i + j) % 3;
       sa.offset = offset;
       offset += int64_t(sa.nk) * sa.nl;
       tb.sub.push_back(sa);
@@ -325,6 +328,30 @@ TEST(TransgraphEndToEnd, Deterministic) {
   EXPECT_EQ(a.channels, b.channels);
 }
 
+// render_into reuses the image's buffers and still writes every pixel of every channel: a pose
+// with invalid pixels (derivatives 0 there) rendered over an image of a valid pose equals a fresh
+// render, and so does the reverse; a different request remakes the channels.
+TEST(TransgraphEndToEnd, RenderIntoAReusedImageEqualsAFreshRender) {
+  Fixture& f = Fixture::get();
+  const TransgraphRenderer tgr(f.tg);
+  std::mt19937_64 rng(6);
+  Pose inside = random_pose(rng), outside;
+  outside.values = {40, 0, 0, 20, 0, 0};  // partly invalid (OutsideThePoseRangeIsFlaggedNotWrong)
+  RenderRequest req;
+  req.derivatives = true;
+  Image reused;
+  for (const Pose* pose : {&inside, &outside, &inside}) {
+    tgr.render_into(f.imager, *pose, req, reused);
+    const Image fresh = tgr.render(f.imager, *pose, req);
+    EXPECT_EQ(reused.names, fresh.names);
+    EXPECT_EQ(reused.channels, fresh.channels);
+  }
+  RenderRequest u_only;
+  tgr.render_into(f.imager, inside, u_only, reused);
+  EXPECT_EQ(reused.names, (std::vector<std::string>{"U", "valid"}));
+  EXPECT_EQ(reused.channels, tgr.render(f.imager, inside, u_only).channels);
+}
+
 TEST(TransgraphEndToEnd, SpeedAgainstTheExactCaster) {
   Fixture& f = Fixture::get();
   const TransgraphRenderer tgr(f.tg);
@@ -387,8 +414,8 @@ TEST(TransgraphFile, BadFilesAreRefusedNamingTheFile) {
   expect_refused("empty.drrtg", "", "too short");
   expect_refused("magic.drrtg", "NOTATGXX" + bytes.substr(8), "bad magic");
   std::string v = bytes;
-  v[8] = 2;
-  expect_refused("version.drrtg", v, "version 2");
+  v[8] = 9;
+  expect_refused("version.drrtg", v, "version 9");
   expect_refused("truncated.drrtg", bytes.substr(0, bytes.size() / 2), "");
   std::string flipped = bytes;
   flipped[bytes.size() / 2] ^= 0x40;
@@ -555,15 +582,16 @@ TEST(TransgraphShards, MergedShardsAreByteIdenticalToASingleBuild) {
   for (const int32_t count : {1, 3, nt + 3}) {  // nt + 3: more shards than C0 rows (some empty)
     SCOPED_TRACE("N = " + std::to_string(count));
     auto files = sc.write_shards(dir, count, "n" + std::to_string(count) + "_");
-    // A shard holds its slice only, and its memory is that of the slice.
+    // A shard holds its slice only (C0 rows in naive order: the default layout offset-major is
+    // re-ordered by the merge), and its memory is that of the slice.
     const Transgraph s1 = sc.build(count - 1, count);
     for (size_t t = 0; t < s1.tables.size(); ++t) {
       const auto& tb = s1.tables[t];
+      const TransgraphTable naive = relayout_transgraph(single.tables[t], TransgraphLayout::kNaive);
       EXPECT_TRUE(tb.partial);
       EXPECT_EQ(tb.value_count, single.tables[t].value_count);
       EXPECT_EQ(int64_t(tb.owned_values.size()), tb.value_hi - tb.value_lo);
-      EXPECT_EQ(0, std::memcmp(tb.values, single.tables[t].values + tb.value_lo,
-                               size_t(tb.value_hi - tb.value_lo) * sizeof(float)));
+      EXPECT_EQ(0, std::memcmp(tb.values, naive.values + tb.value_lo, size_t(tb.value_hi - tb.value_lo) * sizeof(float)));
     }
     std::shuffle(files.begin(), files.end(), rng);
     const auto merged = dir / ("merged" + std::to_string(count) + ".tg");
@@ -926,6 +954,310 @@ TEST(TransgraphValueTypes, AFileWithAnUnknownValueTypeIsRefused) {
   const auto bad = dir / "vt_unknown.tg";
   test::write_text(bad, bytes);
   expect_error([&] { read_transgraph(bad); }, {bad.string(), "unknown Transgraph value type \"float64\""});
+}
+
+// ---------------------------------------------------------------------------------
+// Layouts, path length, version-1 files
+// ---------------------------------------------------------------------------------
+
+TEST(TransgraphLayout, BlockedIndexIsABijectionWithoutPadding) {
+  for (int nk : {1, 2, 3, 7, 50})
+    for (int nl : {1, 2, 3, 4, 5, 8, 9, 51}) {
+      TransgraphSubArray sa;
+      sa.nk = nk;
+      sa.nl = nl;
+      sa.offset = 17;
+      std::vector<int> hit(size_t(nk) * nl, 0);
+      for (int l = 0; l < nl; ++l)
+        for (int k = 0; k < nk; ++k) {
+          const int64_t i = transgraph_value_index(sa, TransgraphLayout::kBlocked, k, l) - 17;
+          ASSERT_TRUE(i >= 0 && i < int64_t(hit.size())) << nk << " " << nl;
+          ++hit[size_t(i)];
+        }
+      for (int h : hit) ASSERT_EQ(h, 1) << nk << " x " << nl;
+    }
+}
+
+TEST(TransgraphLayout, BlockedAndNaiveRenderBitIdenticallyAndTheBuildIsOffsetMajor) {
+  Fixture& f = Fixture::get();
+  EXPECT_EQ(f.tg.tables[0].layout, TransgraphLayout::kOffsetMajor);  // the default
+  const TransgraphTable blocked = relayout_transgraph(f.tg.tables[0], TransgraphLayout::kBlocked);
+  const TransgraphTable naive = relayout_transgraph(blocked, TransgraphLayout::kNaive);
+  const TransgraphTable back = relayout_transgraph(naive, TransgraphLayout::kBlocked);
+  ASSERT_EQ(0, std::memcmp(back.values, blocked.values, size_t(blocked.value_count) * sizeof(float)));
+  const TransgraphRenderer r(f.tg);
+  RenderRequest req;
+  req.derivatives = true;
+  std::mt19937_64 rng(7);
+  for (int n = 0; n < 3; ++n) {
+    const Pose pose = random_pose(rng);
+    const Image a = r.render_table(blocked, f.imager, pose, req), b = r.render_table(naive, f.imager, pose, req);
+    for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
+  }
+  // The multilinear table: both layouts reproduce it (the hand-made table is naive).
+  TransgraphTable tb = small_table(multilinear);
+  const TransgraphTable tbb = relayout_transgraph(tb, TransgraphLayout::kBlocked);
+  for (double s : {-1.2, -0.4, 0.3})
+    for (double a : {-0.1, 0.0, 0.07}) {
+      double u1, u2, g1[4], g2[4];
+      const double t = 2.5, u = s + a, v = t + 0.02;
+      ASSERT_TRUE(tb.interpolate(s, t, u, v, &u1, g1));
+      ASSERT_TRUE(tbb.interpolate(s, t, u, v, &u2, g2));
+      EXPECT_EQ(u1, u2);
+      for (int k = 0; k < 4; ++k) EXPECT_EQ(g1[k], g2[k]);
+    }
+}
+
+// Offset-major (header "Value layouts"): the index is a bijection onto the values, the table renders
+// bit-identically to the sub-array layouts (U and derivatives), survives a file round trip, and
+// records that are not separable, or a sharded build, are refused.
+TEST(TransgraphLayout, OffsetMajorIsABijectionAndRendersBitIdentically) {
+  Fixture& f = Fixture::get();
+  const TransgraphTable& built = f.tg.tables[0];
+  const TransgraphTable om = relayout_transgraph(built, TransgraphLayout::kOffsetMajor);
+  ASSERT_EQ(om.layout, TransgraphLayout::kOffsetMajor);
+  std::vector<uint8_t> hit(static_cast<size_t>(om.value_count), 0);
+  for (int32_t j = 0; j < om.nt; ++j)
+    for (int32_t i = 0; i < om.ns; ++i)
+      for (int32_t l = 0; l < om.at(i, j).nl; ++l)
+        for (int32_t k = 0; k < om.at(i, j).nk; ++k) {
+          const int64_t x = transgraph_value_index(om, i, j, k, l);
+          ASSERT_TRUE(x >= 0 && x < om.value_count);
+          ASSERT_EQ(hit[static_cast<size_t>(x)]++, 0);
+        }
+  const TransgraphRenderer r(f.tg);
+  RenderRequest req;
+  req.derivatives = true;
+  std::mt19937_64 rng(8);
+  for (int n = 0; n < 3; ++n) {
+    const Pose pose = random_pose(rng);
+    const Image a = r.render_table(built, f.imager, pose, req), b = r.render_table(om, f.imager, pose, req);
+    for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
+  }
+  // Back to the sub-array layout: the same bytes.
+  const TransgraphTable back = relayout_transgraph(om, built.layout);
+  ASSERT_EQ(0, std::memcmp(back.values, built.values, size_t(built.value_count) * sizeof(float)));
+  // The multilinear table (hand-made, naive) reproduced alike.
+  TransgraphTable tb = small_table(multilinear, true);
+  const TransgraphTable tom = relayout_transgraph(tb, TransgraphLayout::kOffsetMajor);
+  for (double s : {-1.2, -0.4, 0.3})
+    for (double a : {-0.1, 0.0, 0.07}) {
+      double u1, u2, g1[4], g2[4];
+      const double t = 2.5, u = s + a, v = t + 0.02;
+      ASSERT_TRUE(tb.interpolate(s, t, u, v, &u1, g1));
+      ASSERT_TRUE(tom.interpolate(s, t, u, v, &u2, g2));
+      EXPECT_EQ(u1, u2);
+      for (int k = 0; k < 4; ++k) EXPECT_EQ(g1[k], g2[k]);
+    }
+  // A build in the layout, written and read back (the index is rebuilt on load).
+  TransgraphSettings st = f.settings;
+  st.layout = "offset-major";
+  TransgraphBuildOptions quiet;
+  quiet.progress = quiet.verbose = false;
+  const Transgraph tg = build_transgraph(f.mu, {f.imager}, st, quiet);
+  ASSERT_EQ(tg.tables[0].layout, TransgraphLayout::kOffsetMajor);
+  const auto dir = test::scratch_dir();
+  write_transgraph(dir / "om.drrtg", tg, {f.imager}, f.mu);
+  const Transgraph loaded = read_transgraph(dir / "om.drrtg");
+  EXPECT_EQ(read_transgraph_header(dir / "om.drrtg")["tables"][0]["layout"], "offset-major");
+  const TransgraphRenderer rl(loaded);
+  const Pose pose = random_pose(rng);
+  const Image a = r.render_table(built, f.imager, pose, req), b = rl.render(f.imager, pose, req);
+  for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
+  // Not separable: one record's (a) range moved; the (b) ranges of the general hand-made table.
+  TransgraphTable broken = built;
+  broken.sub[static_cast<size_t>(broken.ns) * 3 + 2].k_lo += 1;
+  broken.layout = TransgraphLayout::kOffsetMajor;
+  for (TransgraphTable* t : {&broken, &tb}) {
+    TransgraphTable general = small_table(multilinear);
+    try {
+      if (t == &broken)
+        index_offset_major(broken, "t.drrtg");
+      else
+        (void)relayout_transgraph(general, TransgraphLayout::kOffsetMajor);
+      ADD_FAILURE() << "accepted a non-separable table";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("separable"), std::string::npos) << e.what();
+    }
+  }
+}
+
+// Shards of the sub-array layouts (their slices are runs of values) merge byte-identically too;
+// offset-major, the default, is covered by TransgraphShards.* and TransgraphValueTypes.*.
+TEST(TransgraphLayout, BlockedAndNaiveShardsMergeByteIdentically) {
+  const ShardScene sc;
+  const auto dir = test::scratch_dir();
+  for (const char* layout : {"blocked", "naive"}) {
+    SCOPED_TRACE(layout);
+    TransgraphSettings st = sc.settings;
+    st.layout = layout;
+    const Transgraph single = sc.build(0, 0, &st);
+    const auto single_file = dir / (std::string("single_") + layout + ".tg");
+    write_transgraph(single_file, single, sc.imagers, sc.mu);
+    const auto files = sc.write_shards(dir, 3, std::string(layout) + "_", &st);
+    const auto merged = dir / (std::string("merged_") + layout + ".tg");
+    EXPECT_EQ(merge_transgraph_shards(merged, files), 3);
+    EXPECT_TRUE(test::read_text(merged) == test::read_text(single_file)) << "merged file differs";
+    EXPECT_EQ(read_transgraph_header(merged)["tables"][0]["layout"], layout);
+  }
+}
+
+TEST(TransgraphLayout, SettingParsedAndRecordedInTheFile) {
+  Scene scene;
+  scene.file = "s.json";
+  scene.json = nlohmann::json::parse(R"({"transgraph": {
+      "nominal_pose": {"parameterization": "euler", "values": [0, 0, 0, 0, 0, 0]},
+      "pose_range": [[-1, 1], [-1, 1], [-1, 1], [-2, 2], [-2, 2], [-2, 2]], "layout": "naive",
+      "path_length": true}})");
+  const auto st = parse_transgraph_settings(scene);
+  EXPECT_EQ(st.layout, "naive");
+  EXPECT_TRUE(st.path_length);
+  for (const char* bad : {R"({"layout": "morton"})", R"({"path_length": 1})"}) {
+    Scene s = scene;
+    s.json["transgraph"].merge_patch(nlohmann::json::parse(bad));
+    try {
+      parse_transgraph_settings(s);
+      ADD_FAILURE() << "accepted " << bad;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(std::string("transgraph.") + (bad[2] == 'l' ? "layout" : "path_length")),
+                std::string::npos)
+          << e.what();
+    }
+  }
+  Fixture& f = Fixture::get();
+  const auto dir = test::scratch_dir();
+  write_transgraph(dir / "b.drrtg", f.tg, {f.imager}, f.mu);
+  const Transgraph loaded = read_transgraph(dir / "b.drrtg");
+  EXPECT_EQ(loaded.tables[0].layout, TransgraphLayout::kOffsetMajor);
+  EXPECT_EQ(read_transgraph_header(dir / "b.drrtg")["tables"][0]["layout"], "offset-major");
+}
+
+// A version-1 file (written before layouts and path lengths) is read as layout naive.
+TEST(TransgraphLayout, VersionOneFilesStayReadable) {
+  Fixture& f = Fixture::get();
+  Transgraph tg = f.tg;
+  tg.tables[0] = relayout_transgraph(f.tg.tables[0], TransgraphLayout::kNaive);
+  const auto dir = test::scratch_dir();
+  write_transgraph(dir / "v2.drrtg", tg, {f.imager}, f.mu);
+  const std::string bytes = test::read_text(dir / "v2.drrtg");
+  uint64_t header_len;
+  std::memcpy(&header_len, bytes.data() + 16, 8);
+  nlohmann::json h = nlohmann::json::parse(bytes.substr(24, header_len));
+  for (auto& t : h["tables"]) t.erase("layout"), t.erase("path_length"), t.erase("L_pad");
+  for (const char* k : {"layout", "path_length", "trim_to_detector"}) h["settings"].erase(k);
+  const size_t data = (24 + header_len + 7) / 8 * 8;
+  std::string head = h.dump();
+  std::string v1(24, '\0');
+  std::memcpy(v1.data(), bytes.data(), 8);
+  const uint32_t version = 1;
+  const uint64_t len = head.size();
+  std::memcpy(v1.data() + 8, &version, 4);
+  std::memcpy(v1.data() + 16, &len, 8);
+  v1 += head;
+  v1.append((8 - v1.size() % 8) % 8, '\0');
+  v1 += bytes.substr(data, bytes.size() - 8 - data);
+  uint64_t hash = 1469598103934665603ull;
+  for (unsigned char c : v1) hash = (hash ^ c) * 1099511628211ull;
+  v1.append(reinterpret_cast<const char*>(&hash), 8);
+  test::write_text(dir / "v1.drrtg", v1);
+  const Transgraph old = read_transgraph(dir / "v1.drrtg");
+  EXPECT_EQ(old.tables[0].layout, TransgraphLayout::kNaive);
+  EXPECT_FALSE(old.tables[0].path_length);
+  const TransgraphRenderer a(f.tg), b(old);
+  Pose pose;
+  pose.values = {1, -2, 0.5, 2, -1, 3};
+  EXPECT_EQ(a.render(f.imager, pose, {}).channel("U"), b.render(f.imager, pose, {}).channel("U"));
+}
+
+// transgraph.path_length: L equals the matching reference renderer's L (the same box chord, closed form).
+TEST(TransgraphPathLength, MatchesTheReferenceRenderersL) {
+  Fixture& f = Fixture::get();
+  TransgraphSettings st = f.settings;
+  st.path_length = true;
+  st.c0_spacing_mm = 3 * f.mu.spacing_mm.minCoeff();  // L does not depend on the spacings: keep it small
+  TransgraphBuildOptions opt;
+  opt.progress = opt.verbose = false;
+  RenderRequest req;
+  req.want_L = true;
+  std::mt19937_64 rng(3);
+  for (const std::string integrator : {"trilinear", "exact"}) {
+    st.integrator = integrator;
+    const Transgraph tg = build_transgraph(f.mu, {f.imager}, st, opt);
+    const TransgraphRenderer r(tg);
+    std::unique_ptr<Renderer> ref;
+    if (integrator == "exact")
+      ref = std::make_unique<ExactCaster>(f.mu);
+    else
+      ref = std::make_unique<TrilinearIntegrator>(f.mu);
+    double worst = 0, Lmax = 0;
+    for (int n = 0; n < 3; ++n) {
+      const Pose pose = random_pose(rng);
+      const Image a = r.render(f.imager, pose, req), b = ref->render(f.imager, pose, req);
+      const auto &La = a.channel("L"), &Lb = b.channel("L"), &valid = a.channel("valid");
+      for (size_t p = 0; p < La.size(); ++p) {
+        ASSERT_EQ(valid[p], 1.0);
+        worst = std::max(worst, std::abs(La[p] - Lb[p]));
+        Lmax = std::max(Lmax, Lb[p]);
+      }
+    }
+    std::printf("%s: max |L_tg - L_ref| %.3e mm (L up to %.1f mm)\n", integrator.c_str(), worst, Lmax);
+    EXPECT_GT(Lmax, 100.0);
+    EXPECT_LT(worst, 1e-9 * Lmax);
+  }
+}
+
+TEST(TransgraphPathLength, WithoutTheChannelLAndMuAirAreRefused) {
+  Fixture& f = Fixture::get();
+  RenderRequest req;
+  req.want_L = true;
+  try {
+    (void)TransgraphRenderer(f.tg).render(f.imager, Pose{}, req);
+    ADD_FAILURE() << "L served without path_length";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("transgraph.path_length"), std::string::npos) << e.what();
+  }
+  const auto dir = test::scratch_dir();
+  write_transgraph(dir / "t.drrtg", f.tg, {f.imager}, f.mu);
+  Scene scene;
+  scene.file = dir / "s.json";
+  scene.imagers = {f.imager};
+  scene.render.method = "transgraph";
+  scene.render.transgraph = dir / "t.drrtg";
+  EXPECT_NO_THROW(make_transgraph_renderer(scene, f.mu));
+  for (int which = 0; which < 2; ++which) {
+    Scene s = scene;
+    if (which == 0)
+      s.render.channels = {"U", "L"};
+    else
+      s.mu_air_per_mm = 1e-4;
+    try {
+      (void)make_transgraph_renderer(s, f.mu);
+      ADD_FAILURE() << "accepted";
+    } catch (const Error& e) {
+      const std::string msg = e.what();
+      EXPECT_NE(msg.find((dir / "t.drrtg").string()), std::string::npos) << msg;
+      EXPECT_NE(msg.find(which == 0 ? "\"L\"" : "mu_air_per_mm"), std::string::npos) << msg;
+      EXPECT_NE(msg.find("transgraph.path_length"), std::string::npos) << msg;
+    }
+  }
+}
+
+TEST(TransgraphTrimming, TrimmedBoxesAreSmallerAndEveryPixelStaysValid) {
+  Fixture& f = Fixture::get();
+  TransgraphSettings untrimmed = f.settings;
+  untrimmed.trim_to_detector = false;
+  const int64_t n_trim = plan_transgraph(f.mu, f.imager, f.settings).sample_count;
+  const int64_t n_full = plan_transgraph(f.mu, f.imager, untrimmed).sample_count;
+  std::printf("samples: %lld trimmed, %lld untrimmed\n", (long long)n_trim, (long long)n_full);
+  EXPECT_LE(n_trim, n_full);
+  // Every pixel valid at the 64 corners of the pose range.
+  const TransgraphRenderer r(f.tg);
+  for (int c = 0; c < 64; ++c) {
+    Pose pose;
+    for (int n = 0; n < 6; ++n) pose.values[size_t(n)] = (c >> n) & 1 ? 5.0 : -5.0;
+    const Image img = r.render(f.imager, pose, {});
+    for (double v : img.channel("valid")) ASSERT_EQ(v, 1.0) << pose.to_string();
+  }
 }
 
 }  // namespace

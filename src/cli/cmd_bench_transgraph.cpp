@@ -36,7 +36,11 @@ struct TransgraphBenchOptions {
   int repeat = 3;  // timed renders per pose (the fastest counts)
   // Multipliers of the default c0 / c1 spacings: the 1 and 0.5, and two coarser ones so that
   // every case has a curve (and a fallback when the finer ones exceed the memory limit).
-  std::vector<double> spacings{2.0, 1.5, 1.0, 0.5};
+  // Each "m" (both spacings x m) or "m0:m1" (C0 spacing x m0, C1 spacing x m1).
+  std::vector<std::string> spacings{"2", "1.5", "1", "0.5"};
+  std::vector<std::string> value_types{"float32", "float16"};
+  std::vector<std::string> cases{"pelvis", "chest", "phantom"};
+  int valid_poses = 64;  // extra random poses (and the 64 corners of the range) for the valid fraction
   double range_mm = 15.0, range_deg = 10.0;
   double max_memory_gib = 1.5;  // per Transgraph
   double max_build_s = 240.0;   // estimated, per Transgraph
@@ -63,14 +67,16 @@ struct PoseTimes {
 };
 
 
-// Renders once and returns the image and its wall time.
-Image render_timed(const Renderer& r, const Imager& im, const Pose& pose, bool derivatives, double* secs) {
+// Renders once into `out` and returns the wall time. Every renderer renders into a reused image
+// (Renderer::render_into), as a loop over poses does: fresh output buffers would add their page
+// faults (about 10 ms for the 3.5 MiB of U + 6 derivative channels at 256^2 on these virtual
+// machines) to every timing.
+double render_timed(const Renderer& r, const Imager& im, const Pose& pose, bool derivatives, Image& out) {
   RenderRequest req;
   req.derivatives = derivatives;
   const auto t0 = std::chrono::steady_clock::now();
-  Image image = r.render(im, pose, req);
-  *secs = bench::seconds_since(t0);
-  return image;
+  r.render_into(im, pose, req, out);
+  return bench::seconds_since(t0);
 }
 
 Scene method_scene(const std::string& method) {
@@ -101,13 +107,46 @@ struct RangeError {
   double rms() const { return count ? std::sqrt(sum_sq / static_cast<double>(count)) : NAN; }
 };
 
+struct Spacing {
+  double c0 = 1, c1 = 1;
+  std::string label() const {
+    std::ostringstream s;
+    s << "x" << c0;
+    if (c1 != c0) s << ":" << c1;
+    return s.str();
+  }
+};
+
+Spacing parse_spacing(const std::string& text) {
+  Spacing sp;
+  try {
+    size_t used = 0;
+    const size_t colon = text.find(':');
+    sp.c0 = std::stod(text.substr(0, colon), &used);
+    if (used != (colon == std::string::npos ? text.size() : colon)) throw std::invalid_argument(text);
+    sp.c1 = sp.c0;
+    if (colon != std::string::npos) {
+      sp.c1 = std::stod(text.substr(colon + 1), &used);
+      if (used != text.size() - colon - 1) throw std::invalid_argument(text);
+    }
+  } catch (const std::exception&) {
+    fail("--spacings", "\"" + text + "\" is not a multiplier m or a pair m0:m1");
+  }
+  if (!(sp.c0 > 0) || !(sp.c1 > 0) || !std::isfinite(sp.c0) || !std::isfinite(sp.c1))
+    fail("--spacings", "multipliers must be positive and finite, got \"" + text + "\"");
+  return sp;
+}
+
 struct Row {
-  std::string ct, note;
-  double mult = 0, ds_mm = 0, dc_mm = 0;
+  std::string ct, note, value_type = "float32";
+  Spacing mult;
+  double ds_mm = 0, dc_mm = 0;
   int64_t samples = 0;
-  double mib = 0, build_s = NAN;
+  double mib = 0, mib_untrimmed = NAN, build_s = NAN;
   double tg_u_s = NAN, tg_d_s = NAN, tri_u_s = NAN, tri_d_s = NAN, exact_s = NAN;
-  double valid = NAN, u_rms = NAN, u_max = NAN;
+  double naive_u_s = NAN, naive_d_s = NAN;  // the same table in the naive layout
+  double blocked_u_s = NAN;                  // and in the blocked layout
+  double valid = NAN, valid_min = NAN, u_rms = NAN, u_max = NAN;
   std::vector<double> d_rms, d_max;
   bool built = false;
   double worst_d_rms() const {
@@ -152,7 +191,7 @@ Case make_phantom_case() {
 
 // The Transgraph settings over +-range about the identity, rotation centre at `iso`.
 TransgraphSettings settings_for(const TransgraphBenchOptions& opt, const Volume& mu, const Vec3& iso,
-                                double mult) {
+                                const Spacing& mult, const Imager& im) {
   TransgraphSettings st;
   st.nominal_pose.parameterization = PoseParameterization::Euler;
   st.nominal_pose.values.assign(kPoseParameters, 0.0);
@@ -162,8 +201,17 @@ TransgraphSettings settings_for(const TransgraphBenchOptions& opt, const Volume&
     st.pose_range.push_back({-r, r});
   }
   st.integrator = "trilinear";
-  // c1_spacing_mm stays 0: derived as z_t ds / R, so it scales with ds like the c0 spacing.
-  st.c0_spacing_mm = mult * mu.spacing_mm.minCoeff();
+  // C0: mult.c0 x the smallest voxel spacing; C1: mult.c1 x the default z_t ds0 / R (ds0 the default
+  // C0 spacing), i.e. the planner's default for mult.c0 == mult.c1.
+  st.c0_spacing_mm = mult.c0 * mu.spacing_mm.minCoeff();
+  (void)im;
+  double R = 0;  // the planner's R: half the diagonal of the trilinear support box (-1, n)
+  for (int n = 0; n < 8; ++n) {
+    const Vec3 x((n & 1) ? double(mu.dims[0]) : -1.0, (n & 2) ? double(mu.dims[1]) : -1.0,
+                 (n & 4) ? double(mu.dims[2]) : -1.0);
+    R = std::max(R, (mu.T_ct_ijk() * x - mu.center_ct_mm()).norm());
+  }
+  st.c1_spacing_mm = mult.c1 * st.z_t_mm * mu.spacing_mm.minCoeff() / R;
   return st;
 }
 
@@ -191,17 +239,19 @@ std::string fmt(const char* f, double x) {
   return buf;
 }
 
-std::string mult_label(double m) {
-  std::ostringstream s;
-  s << "x" << m;
-  return s.str();
-}
 
 void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& common) {
   const auto start = std::chrono::steady_clock::now();
   if (opt.spacings.empty()) fail("--spacings", "no spacing multipliers given");
-  for (double m : opt.spacings)
-    if (!(m > 0) || !std::isfinite(m)) fail("--spacings", "multipliers must be positive and finite");
+  for (const auto& m : opt.spacings) (void)parse_spacing(m);
+  for (const auto& vt : opt.value_types) {
+    TransgraphValueType type;
+    if (!parse_transgraph_value_type(vt, &type)) fail("--value-types", "unknown value type \"" + vt + "\"");
+  }
+  if (opt.value_types.empty()) fail("--value-types", "no value type given");
+  for (const auto& cs : opt.cases)
+    if (cs != "pelvis" && cs != "chest" && cs != "phantom")
+      fail("--cases", "unknown case \"" + cs + "\" (pelvis, chest, phantom)");
   const fs::path dir = data_folder(opt.data);
   const fs::path out_dir = opt.out;
   fs::create_directories(out_dir);
@@ -209,6 +259,8 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
   std::vector<Row> rows;
 
   for (int which = 0; which < 3; ++which) {
+    const char* tags[3] = {"pelvis", "chest", "phantom"};
+    if (std::find(opt.cases.begin(), opt.cases.end(), tags[which]) == opt.cases.end()) continue;
     const Case c = which == 0   ? load_ct(dir / "abdomen_pelvis_ct_3mm.nii.gz")
                    : which == 1 ? load_ct(dir / "chest_ct_1p5mm.nii.gz")
                                 : make_phantom_case();
@@ -226,48 +278,64 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     const auto exact = make_renderer(method_scene("exact"), c.data);
     std::vector<Image> ref(poses.size());
     PoseTimes t_tri_u(poses.size()), t_tri_d(poses.size()), t_exact(poses.size());
-    {
-      double warm;
-      (void)render_timed(*exact, im, poses[0], false, &warm);
-      (void)render_timed(*tri, im, poses[0], true, &warm);
-    }
+    Image exact_image, tri_u_image, tri_d_image;
+    (void)render_timed(*exact, im, poses[0], false, exact_image);
+    (void)render_timed(*tri, im, poses[0], true, tri_d_image);
     for (int rep = 0; rep < opt.repeat; ++rep)
       for (size_t k = 0; k < poses.size(); ++k) {
-        double t;
-        Image d = render_timed(*tri, im, poses[k], true, &t);
-        t_tri_d.add(k, t);
-        if (rep == 0) ref[k] = std::move(d);
-        (void)render_timed(*tri, im, poses[k], false, &t);
-        t_tri_u.add(k, t);
-        (void)render_timed(*exact, im, poses[k], false, &t);
-        t_exact.add(k, t);
+        t_tri_d.add(k, render_timed(*tri, im, poses[k], true, tri_d_image));
+        if (rep == 0) ref[k] = tri_d_image;
+        t_tri_u.add(k, render_timed(*tri, im, poses[k], false, tri_u_image));
+        t_exact.add(k, render_timed(*exact, im, poses[k], false, exact_image));
       }
     // The cost of one whole-line sample is about that of one trilinear pixel (the same
     // integrator along a line through the volume, TBB over all cores alike).
     const double sample_s = t_tri_u.median() / (static_cast<double>(opt.size) * opt.size);
     const std::vector<std::string> names = poses[0].parameter_names();
 
-    auto try_build = [&](double mult, const std::string& tag_note) {
+    // Random poses for the valid fraction, and the 64 corners of the range.
+    std::vector<Pose> valid_poses;
+    {
+      TransgraphBenchOptions vo = opt;
+      vo.poses = opt.valid_poses;
+      vo.seed = opt.seed + 1;
+      if (opt.valid_poses > 0) valid_poses = random_poses(vo, iso);
+      for (int c = 0; c < 64; ++c) {
+        Pose p;
+        p.center_w_mm = iso;
+        for (int n = 0; n < kPoseParameters; ++n)
+          p.values[n] = ((c >> n) & 1 ? 1 : -1) * (n < 3 ? opt.range_mm : opt.range_deg);
+        valid_poses.push_back(p);
+      }
+    }
+
+    // Rows of one spacing: one per value type (the 16-bit ones converted from the float32 build).
+    auto try_build = [&](const Spacing& mult, const std::string& tag_note) {
+      std::vector<Row> out;
       Row row;
       row.ct = c.name;
       row.mult = mult;
       row.tri_u_s = t_tri_u.median();
       row.tri_d_s = t_tri_d.median();
       row.exact_s = t_exact.median();
-      const TransgraphSettings st = settings_for(opt, mu, iso, mult);
+      const TransgraphSettings st = settings_for(opt, mu, iso, mult, im);
       const TransgraphPlan plan = plan_transgraph(mu, im, st);
+      TransgraphSettings st_untrimmed = st;
+      st_untrimmed.trim_to_detector = false;
+      const int64_t untrimmed = plan_transgraph(mu, im, st_untrimmed).sample_count;
       row.ds_mm = plan.table.ds_mm;
       row.dc_mm = plan.table.dc_mm;
       row.samples = plan.sample_count;
-      const double bytes = static_cast<double>(plan.sample_count) * sizeof(float) +
-                           static_cast<double>(plan.table.sub.size() * sizeof(TransgraphSubArray));
+      const double table_bytes = static_cast<double>(plan.table.sub.size() * sizeof(TransgraphSubArray));
+      const double bytes = static_cast<double>(plan.sample_count) * sizeof(float) + table_bytes;
       row.mib = bytes / (1024.0 * 1024.0);
+      row.mib_untrimmed = (static_cast<double>(untrimmed) * sizeof(float) + table_bytes) / (1024.0 * 1024.0);
       const double est_s = sample_s * static_cast<double>(plan.sample_count);
       std::printf(
-          "plan %-18s %-6s C0 %d x %d (%.3g mm), C1 %.4g mm: %.1f M samples, %.0f MiB, ~%.0f s to build "
-          "(bench estimate)\n",
-          c.name.c_str(), mult_label(mult).c_str(), plan.table.ns, plan.table.nt, row.ds_mm, row.dc_mm,
-          plan.sample_count / 1e6, row.mib, est_s);
+          "plan %-18s %-8s C0 %d x %d (%.3g mm), C1 %.4g mm: %.1f M samples (%.1f M untrimmed), %.0f MiB "
+          "float32, ~%.0f s to build (bench estimate)\n",
+          c.name.c_str(), mult.label().c_str(), plan.table.ns, plan.table.nt, row.ds_mm, row.dc_mm,
+          plan.sample_count / 1e6, untrimmed / 1e6, row.mib, est_s);
       std::fflush(stdout);
       row.note = tag_note;
       TransgraphBuildOptions bo;
@@ -282,68 +350,119 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         }
         row.note = fmt("skipped: needs %.2f GiB", bytes / (1024.0 * 1024.0 * 1024.0)) +
                    fmt(" > %.2g GiB", opt.max_memory_gib);
-        return row;
+        out.push_back(row);
+        return out;
       }
       if (est_s > opt.max_build_s) {
         row.note = fmt("skipped: build ~%.0f s", est_s) + fmt(" > %.0f s", opt.max_build_s);
-        return row;
+        out.push_back(row);
+        return out;
       }
       const auto t0 = std::chrono::steady_clock::now();
       const Transgraph tg = build_transgraph(mu, {im}, st, bo);
       row.build_s = bench::seconds_since(t0);
       row.built = true;
       const TransgraphRenderer renderer(tg);
-      {
-        double warm;
-        (void)render_timed(renderer, im, poses[0], true, &warm);
-      }
-      PoseTimes t_u(poses.size()), t_d(poses.size());
-      double valid_sum = 0;
-      RangeError u_err;
-      std::vector<RangeError> d_err(names.size());
-      for (int rep = 0; rep < opt.repeat; ++rep)
-        for (size_t k = 0; k < poses.size(); ++k) {
-          double t;
-          const Image u = render_timed(renderer, im, poses[k], false, &t);
-          t_u.add(k, t);
-          const Image d = render_timed(renderer, im, poses[k], true, &t);
-          t_d.add(k, t);
-          if (rep > 0) continue;  // deterministic: the same images again
-          const auto& valid = d.channel("valid");
+      for (const std::string& vt : opt.value_types) {
+        TransgraphValueType type;
+        if (!parse_transgraph_value_type(vt, &type)) fail("--value-types", "unknown value type \"" + vt + "\"");
+        Row r = row;
+        r.value_type = to_string(type);
+        const TransgraphTable table = type == TransgraphValueType::kFloat32
+                                          ? relayout_transgraph(tg.tables[0], TransgraphLayout::kOffsetMajor)
+                                          : relayout_transgraph(convert_transgraph_values(tg.tables[0], type),
+                                                                TransgraphLayout::kOffsetMajor);
+        const TransgraphTable naive = relayout_transgraph(table, TransgraphLayout::kNaive);
+        const TransgraphTable blocked = relayout_transgraph(table, TransgraphLayout::kBlocked);
+        const double value_bytes = static_cast<double>(table.value_count) * transgraph_value_bytes(type);
+        r.mib = (value_bytes + table_bytes) / (1024.0 * 1024.0);
+        r.mib_untrimmed = (static_cast<double>(untrimmed) * transgraph_value_bytes(type) + table_bytes) /
+                          (1024.0 * 1024.0);
+        // Into reused images (render_timed).
+        auto render = [&](const TransgraphTable& tb, const Pose& pose, bool deriv, Image& out) {
+          RenderRequest req;
+          req.derivatives = deriv;
+          const auto t = std::chrono::steady_clock::now();
+          renderer.render_table_into(tb, im, pose, req, out);
+          return bench::seconds_since(t);
+        };
+        Image u, d, nu, nd, bu;
+        (void)render(table, poses[0], true, d);
+        (void)render(naive, poses[0], true, nd);
+        (void)render(table, poses[0], false, u);
+        (void)render(naive, poses[0], false, nu);
+        (void)render(blocked, poses[0], false, bu);
+        PoseTimes t_u(poses.size()), t_d(poses.size()), t_nu(poses.size()), t_nd(poses.size()), t_bu(poses.size());
+        double valid_sum = 0;
+        RangeError u_err;
+        std::vector<RangeError> d_err(names.size());
+        for (int rep = 0; rep < opt.repeat; ++rep)
+          for (size_t k = 0; k < poses.size(); ++k) {
+            t_u.add(k, render(table, poses[k], false, u));
+            t_d.add(k, render(table, poses[k], true, d));
+            t_nu.add(k, render(naive, poses[k], false, nu));
+            t_nd.add(k, render(naive, poses[k], true, nd));
+            t_bu.add(k, render(blocked, poses[k], false, bu));
+            if (rep > 0) continue;  // deterministic: the same images again
+            if (nu.channel("U") != u.channel("U") || bu.channel("U") != u.channel("U") ||
+                nd.channel("dU/d" + names[0]) != d.channel("dU/d" + names[0]))
+              fail("bench transgraph", "the layouts render differently (a bug)");
+            const auto& valid = d.channel("valid");
+            double nv = 0;
+            for (double v : valid) nv += v > 0.5;
+            valid_sum += nv / static_cast<double>(valid.size());
+            u_err.add(u.channel("U"), ref[k].channel("U"), u.channel("valid"));
+            for (size_t n = 0; n < names.size(); ++n)
+              d_err[n].add(d.channel("dU/d" + names[n]), ref[k].channel("dU/d" + names[n]), valid);
+          }
+        r.tg_u_s = t_u.median();
+        r.tg_d_s = t_d.median();
+        r.naive_u_s = t_nu.median();
+        r.naive_d_s = t_nd.median();
+        r.blocked_u_s = t_bu.median();
+        r.valid = valid_sum / static_cast<double>(poses.size());
+        // Valid fraction over the extra poses (corners of the range included): the worst pose.
+        r.valid_min = r.valid;
+        for (const Pose& vp : valid_poses) {
+          (void)render(table, vp, false, u);
           double nv = 0;
-          for (double v : valid) nv += v > 0.5;
-          valid_sum += nv / static_cast<double>(valid.size());
-          u_err.add(u.channel("U"), ref[k].channel("U"), u.channel("valid"));
-          for (size_t n = 0; n < names.size(); ++n)
-            d_err[n].add(d.channel("dU/d" + names[n]), ref[k].channel("dU/d" + names[n]), valid);
+          for (double v : u.channel("valid")) nv += v > 0.5;
+          r.valid_min = std::min(r.valid_min, nv / static_cast<double>(u.width * u.height));
         }
-      row.tg_u_s = t_u.median();
-      row.tg_d_s = t_d.median();
-      row.valid = valid_sum / static_cast<double>(poses.size());
-      row.u_rms = u_err.rms();
-      row.u_max = u_err.max;
-      for (size_t n = 0; n < names.size(); ++n) {
-        row.d_rms.push_back(d_err[n].rms());
-        row.d_max.push_back(d_err[n].count ? d_err[n].max : NAN);
+        r.u_rms = u_err.rms();
+        r.u_max = u_err.max;
+        for (size_t n = 0; n < names.size(); ++n) {
+          r.d_rms.push_back(d_err[n].rms());
+          r.d_max.push_back(d_err[n].count ? d_err[n].max : NAN);
+        }
+        std::fprintf(stderr,
+                     "  %s %s %s: built in %.1f s, U %.2f ms (naive %.2f), U+d %.2f ms (naive %.2f), U rms "
+                     "%.3g%%, worst dU rms %.3g%% of range, valid min %.4f\n",
+                     c.name.c_str(), mult.label().c_str(), r.value_type.c_str(), r.build_s, 1e3 * r.tg_u_s,
+                     1e3 * r.naive_u_s, 1e3 * r.tg_d_s, 1e3 * r.naive_d_s, 100 * r.u_rms,
+                     100 * r.worst_d_rms(), r.valid_min);
+        out.push_back(r);
       }
-      std::fprintf(stderr, "  %s %s: built in %.1f s, U %.2f ms, U+d %.2f ms, U rms %.3g%% of range\n",
-                   c.name.c_str(), mult_label(mult).c_str(), row.build_s, 1e3 * row.tg_u_s, 1e3 * row.tg_d_s,
-                   100 * row.u_rms);
-      return row;
+      return out;
     };
 
     bool any = false;
-    std::vector<double> mults = opt.spacings;
-    std::sort(mults.begin(), mults.end(), std::greater<>());  // coarsest first
-    for (double m : mults) {
-      rows.push_back(try_build(m, ""));
-      any = any || rows.back().built;
+    std::vector<Spacing> mults;
+    for (const auto& text : opt.spacings) mults.push_back(parse_spacing(text));
+    std::stable_sort(mults.begin(), mults.end(),
+                     [](const Spacing& a, const Spacing& b) { return a.c0 * a.c1 > b.c0 * b.c1; });  // coarsest first
+    for (const Spacing& m : mults) {
+      for (Row& r : try_build(m, "")) {
+        any = any || r.built;
+        rows.push_back(std::move(r));
+      }
     }
     // Nothing requested fits: fall back to coarser spacings (samples shrink about as m^-4).
-    for (double m = mults.front() * 1.5; !any && m <= mults.front() * 8; m *= 1.5) {
-      rows.push_back(try_build(m, "coarser (requested spacings do not fit)"));
-      any = rows.back().built;
-      if (!any) rows.pop_back();
+    for (double m = mults.front().c0 * 1.5; !any && m <= mults.front().c0 * 8; m *= 1.5) {
+      std::vector<Row> got = try_build(Spacing{m, m}, "coarser (requested spacings do not fit)");
+      any = !got.empty() && got.front().built;
+      if (any)
+        for (Row& r : got) rows.push_back(std::move(r));
     }
   }
 
@@ -353,43 +472,52 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
   // Table.
   std::printf(
       "\nTransgraph vs trilinear reference, AP %dx%d, %d random poses over +-%g mm / +-%g deg (times: "
-      "medians "
-      "over poses; errors: |TG - ref| / range of the reference channel over valid pixels)\n",
-      opt.size, opt.size, opt.poses, opt.range_mm, opt.range_deg);
-  std::printf("%-22s %6s %6s %7s %8s %7s %7s %7s %7s %7s %7s %7s %6s %6s %6s %7s %7s %7s %7s  %s\n", "ct",
-              "mult", "ds_mm", "dc_mm", "Msamples", "MiB", "build_s", "tgU_ms", "tgUd_ms", "triU_ms",
-              "triUdms", "exactms", "xexact", "xtriUd", "valid%", "Urms%", "Umax%", "dUrms%", "dUmax%",
-              "note");
+      "medians over poses of the fastest of %d; errors: |TG - ref| / range of the reference channel over "
+      "valid pixels; layouts: offset-major (default, tg*), naive (nv*), blocked (blk*), same values; nv/om = naive U "
+      "time / offset-major U time)\n",
+      opt.size, opt.size, opt.poses, opt.range_mm, opt.range_deg, opt.repeat);
+  std::printf(
+      "%-22s %-8s %-7s %6s %7s %7s %6s %7s %7s %7s %7s %7s %7s %7s %7s %7s %6s %6s %8s %7s %7s %7s %7s  %s\n", "ct",
+      "mult", "type", "ds_mm", "dc_mm", "MiB", "untrMiB", "build_s", "tgU_ms", "tgUd_ms", "nvU_ms", "nvUd_ms",
+      "blkU_ms", "nv/om", "triUdms", "exactms", "xexact", "xtriUd", "validmin", "Urms%", "Umax%", "dUrms%", "dUmax%",
+      "note");
   for (const auto& r : rows) {
     std::printf(
-        "%-22s %6s %6s %7s %8.2f %7.0f %7s %7s %7s %7.1f %7.1f %7.1f %6s %6s %6s %7s %7s %7s %7s  %s\n",
-        r.ct.c_str(), mult_label(r.mult).c_str(), fmt("%.3g", r.ds_mm).c_str(), fmt("%.4f", r.dc_mm).c_str(),
-        r.samples / 1e6, r.mib, fmt("%.1f", r.build_s).c_str(), fmt("%.2f", 1e3 * r.tg_u_s).c_str(),
-        fmt("%.2f", 1e3 * r.tg_d_s).c_str(), 1e3 * r.tri_u_s, 1e3 * r.tri_d_s, 1e3 * r.exact_s,
+        "%-22s %-8s %-7s %6s %7s %7.0f %6.0f %7s %7s %7s %7s %7s %7s %7s %7.1f %7.1f %7s %6s %8s %7s %7s %7s %7s  "
+        "%s\n",
+        r.ct.c_str(), r.mult.label().c_str(), r.value_type.c_str(), fmt("%.3g", r.ds_mm).c_str(),
+        fmt("%.4f", r.dc_mm).c_str(), r.mib, r.mib_untrimmed, fmt("%.1f", r.build_s).c_str(),
+        fmt("%.2f", 1e3 * r.tg_u_s).c_str(), fmt("%.2f", 1e3 * r.tg_d_s).c_str(),
+        fmt("%.2f", 1e3 * r.naive_u_s).c_str(), fmt("%.2f", 1e3 * r.naive_d_s).c_str(),
+        fmt("%.2f", 1e3 * r.blocked_u_s).c_str(), fmt("%.2f", r.naive_u_s / r.tg_u_s).c_str(), 1e3 * r.tri_d_s, 1e3 * r.exact_s,
         fmt("%.1f", r.exact_s / r.tg_u_s).c_str(), fmt("%.1f", r.tri_d_s / r.tg_d_s).c_str(),
-        fmt("%.2f", 100 * r.valid).c_str(), fmt("%.3f", 100 * r.u_rms).c_str(),
+        fmt("%.4f", 100 * r.valid_min).c_str(), fmt("%.3f", 100 * r.u_rms).c_str(),
         fmt("%.2f", 100 * r.u_max).c_str(), fmt("%.3f", 100 * r.worst_d_rms()).c_str(),
         fmt("%.2f", 100 * r.worst_d_max()).c_str(), r.note.c_str());
   }
-  std::printf("\nPer derivative channel: rms%% / max%% of the channel's range\n%-22s %6s", "ct", "mult");
+  std::printf("\nPer derivative channel: rms%% / max%% of the channel's range\n%-22s %-8s %-7s", "ct", "mult",
+              "type");
   for (const auto& n : channels) std::printf(" %15s", n.c_str());
   std::printf("\n");
   for (const auto& r : rows) {
     if (!r.built) continue;
-    std::printf("%-22s %6s", r.ct.c_str(), mult_label(r.mult).c_str());
+    std::printf("%-22s %-8s %-7s", r.ct.c_str(), r.mult.label().c_str(), r.value_type.c_str());
     for (size_t n = 0; n < r.d_rms.size(); ++n)
       std::printf(" %15s", (fmt("%.3f", 100 * r.d_rms[n]) + " / " + fmt("%.2f", 100 * r.d_max[n])).c_str());
     std::printf("\n");
   }
   // The figures, per built Transgraph.
-  std::printf("\nTargets: U < 5 ms, U+d < 15 ms, >= 20x exact, U rms < 0.5%%, dU rms < 2%%, <= 200 MB\n");
+  std::printf(
+      "\nTargets: U < 5 ms, U+d < 15 ms, >= 20x exact, U rms < 0.5%%, dU rms < 2%%, <= 200 MB (1e6 bytes), every "
+      "pixel valid at every pose\n");
   for (const auto& r : rows) {
     if (!r.built) continue;
     auto mark = [](bool ok) { return ok ? "yes" : "NO"; };
-    std::printf("%-22s %6s  U<5ms %-3s  Ud<15ms %-3s  20x %-3s  Urms %-3s  dUrms %-3s  200MB %-3s\n",
-                r.ct.c_str(), mult_label(r.mult).c_str(), mark(r.tg_u_s < 5e-3), mark(r.tg_d_s < 15e-3),
-                mark(r.exact_s / r.tg_u_s >= 20), mark(r.u_rms < 5e-3), mark(r.worst_d_rms() < 2e-2),
-                mark(r.mib * 1024 * 1024 <= 200e6));
+    std::printf(
+        "%-22s %-8s %-7s  U<5ms %-3s  Ud<15ms %-3s  20x %-3s  Urms %-3s  dUrms %-3s  200MB %-3s  valid %-3s\n",
+        r.ct.c_str(), r.mult.label().c_str(), r.value_type.c_str(), mark(r.tg_u_s < 5e-3), mark(r.tg_d_s < 15e-3),
+        mark(r.exact_s / r.tg_u_s >= 20), mark(r.u_rms < 5e-3), mark(r.worst_d_rms() < 2e-2),
+        mark(r.mib * 1024 * 1024 <= 200e6), mark(r.valid_min == 1.0));
   }
 
   // CSV.
@@ -397,19 +525,22 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
   {
     std::ofstream f(csv);
     if (!f) fail(csv.string(), "cannot write the CSV");
-    f << "ct,spacing_mult,ds_mm,dc_mm,samples,memory_mib,build_s,tg_U_s,tg_U_deriv_s,trilinear_U_s,"
-         "trilinear_U_deriv_s,exact_U_s,speedup_vs_exact,speedup_deriv_vs_trilinear,valid_fraction,U_rms_rel_"
-         "range,"
+    f << "ct,spacing_mult,value_type,ds_mm,dc_mm,samples,memory_mib,memory_untrimmed_mib,build_s,tg_U_s,"
+         "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,trilinear_U_s,"
+         "trilinear_U_deriv_s,exact_U_s,speedup_vs_exact,speedup_deriv_vs_trilinear,valid_fraction,"
+         "valid_fraction_min,U_rms_rel_range,"
          "U_max_rel_range";
     for (const auto& n : channels) f << "," << n << "_rms_rel_range," << n << "_max_rel_range";
     f << ",note\n";
     for (const auto& r : rows) {
       auto num = [](double x) { return std::isfinite(x) ? fmt("%.6g", x) : std::string(); };
-      f << r.ct << "," << r.mult << "," << num(r.ds_mm) << "," << num(r.dc_mm) << "," << r.samples << ","
-        << num(r.mib) << "," << num(r.build_s) << "," << num(r.tg_u_s) << "," << num(r.tg_d_s) << ","
+      f << r.ct << "," << r.mult.label() << "," << r.value_type << "," << num(r.ds_mm) << "," << num(r.dc_mm)
+        << "," << r.samples << "," << num(r.mib) << "," << num(r.mib_untrimmed) << "," << num(r.build_s) << ","
+        << num(r.tg_u_s) << "," << num(r.tg_d_s) << "," << num(r.naive_u_s) << "," << num(r.naive_d_s) << ","
+        << num(r.blocked_u_s) << ","
         << num(r.tri_u_s) << "," << num(r.tri_d_s) << "," << num(r.exact_s) << ","
         << num(r.exact_s / r.tg_u_s) << "," << num(r.tri_d_s / r.tg_d_s) << "," << num(r.valid) << ","
-        << num(r.u_rms) << "," << num(r.u_max);
+        << num(r.valid_min) << "," << num(r.u_rms) << "," << num(r.u_max);
       for (size_t n = 0; n < channels.size(); ++n)
         f << "," << (n < r.d_rms.size() ? num(r.d_rms[n]) : "") << ","
           << (n < r.d_max.size() ? num(r.d_max[n]) : "");
@@ -428,7 +559,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     Series tu{tag + " U", {}, {}, {}, true}, td{tag + " worst dU/d*", {}, {}, {}, true};
     for (const auto& r : rows) {
       if (r.ct != ct || !r.built) continue;
-      const std::string label = mult_label(r.mult);
+      const std::string label = r.mult.label() + (r.value_type == "float32" ? "" : " " + r.value_type);
       mu_.x.push_back(r.mib), mu_.y.push_back(r.u_rms), mu_.point_labels.push_back(label);
       md.x.push_back(r.mib), md.y.push_back(r.worst_d_rms()), md.point_labels.push_back(label);
       tu.x.push_back(1e3 * r.tg_u_s), tu.y.push_back(r.u_rms), tu.point_labels.push_back(label);
@@ -470,11 +601,22 @@ void add_bench_transgraph_command(CLI::App* bench, Common& common) {
   cmd->add_option("--repeat", opt->repeat, "timed renders per pose (fastest counts; median over poses)")
       ->check(CLI::Range(1, 100))
       ->capture_default_str();
-  cmd->add_option(
-         "--spacings", opt->spacings,
-         "multipliers of the default sample spacings (C0: smallest voxel spacing; C1: z_t ds / R), comma "
-         "separated")
+  cmd->add_option("--spacings", opt->spacings,
+                  "multipliers of the default sample spacings (C0: smallest voxel spacing; C1: z_t ds / R), comma "
+                  "separated: m (both) or m0:m1 (C0 x m0, C1 x m1)")
       ->delimiter(',')
+      ->capture_default_str();
+  cmd->add_option("--value-types", opt->value_types,
+                  "value types to measure (float32, float16, quantised16; the 16-bit ones converted from the "
+                  "float32 build), comma separated")
+      ->delimiter(',')
+      ->capture_default_str();
+  cmd->add_option("--cases", opt->cases, "what to image: pelvis, chest, phantom (comma separated)")
+      ->delimiter(',')
+      ->capture_default_str();
+  cmd->add_option("--valid-poses", opt->valid_poses,
+                  "extra random poses (besides the 64 corners of the range) for the worst valid fraction")
+      ->check(CLI::Range(0, 100000))
       ->capture_default_str();
   cmd->add_option("--range-mm", opt->range_mm, "translation range +- (mm)")
       ->check(CLI::Range(0.0, 200.0))
