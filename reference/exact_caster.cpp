@@ -367,7 +367,6 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
   double na_max = -1.0;
   for (int l = 0; l < kLanes; ++l) na_max = std::max(na_max, p.na[l]);
   __mmask8 bad = 0;
-  const __m256 fzero = _mm256_setzero_ps();
   for (double m = 0.0; m <= na_max; m += 1.0) {
     const __m512d md = _mm512_set1_pd(m);
     const __mmask8 act = _mm512_cmp_pd_mask(md, na, _CMP_LE_OQ);
@@ -382,9 +381,20 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
     const __m256i vmid = _mm256_add_epi32(lin, _mm256_mask_blend_epi32(bf, dC, dB));
     const __m256i vend = _mm256_add_epi32(_mm256_add_epi32(lin, dB), dC);
     // vend = lin without a crossing and vmid = vend without two: load only what differs.
-    const __m256 f0 = _mm256_mmask_i32gather_ps(fzero, act, lin, data, 4);
-    const __m256 f2 = _mm256_mmask_i32gather_ps(f0, hb | hc, vend, data, 4);
-    const __m256 f1 = _mm256_mmask_i32gather_ps(f2, hb & hc, vmid, data, 4);
+    alignas(32) int32_t i0[8], i2[8];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(i0), _mm256_maskz_mov_epi32(act, lin));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(i2), _mm256_maskz_mov_epi32(act, vend));
+    const __m256 f0 = _mm256_setr_ps(data[i0[0]], data[i0[1]], data[i0[2]], data[i0[3]], data[i0[4]], data[i0[5]],
+                                     data[i0[6]], data[i0[7]]);
+    const __m256 f2 = _mm256_setr_ps(data[i2[0]], data[i2[1]], data[i2[2]], data[i2[3]], data[i2[4]], data[i2[5]],
+                                     data[i2[6]], data[i2[7]]);
+    __m256 f1 = f2;
+    if (hb & hc) {
+      alignas(32) int32_t i1[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(i1), _mm256_maskz_mov_epi32(act, vmid));
+      f1 = _mm256_setr_ps(data[i1[0]], data[i1[1]], data[i1[2]], data[i1[3]], data[i1[4]], data[i1[5]], data[i1[6]],
+                          data[i1[7]]);
+    }
     const __m512d g0 = _mm512_cvtps_pd(f0), g1 = _mm512_cvtps_pd(f1), g2 = _mm512_cvtps_pd(f2);
     sum0 = _mm512_mask_add_pd(sum0, act, sum0, _mm512_mul_pd(g0, _mm512_sub_pd(m1, s0)));
     sum1 = _mm512_mask_add_pd(sum1, act, sum1, _mm512_mul_pd(g1, _mm512_sub_pd(m2, m1)));

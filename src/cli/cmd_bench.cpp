@@ -783,10 +783,25 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
       r.image_bytes = static_cast<int64_t>(image.channels.size()) * image.width * image.height *
                       static_cast<int64_t>(sizeof(double));
       r.peak_rss = peak_rss_bytes();
+      // The same renders into the one image kept from the last (Renderer::render_into), as a batch
+      // or registration loop renders: the fresh output buffer's page faults (about 10 us per 4 KiB
+      // on these virtual machines) are then not part of the time. Same pixels.
+      std::vector<double> reuse_times;
+      for (int k = 0; k < opt.repeat; ++k) {
+        const auto t0 = std::chrono::steady_clock::now();
+        caster.render_into(c.imager, pose, RenderRequest{}, image);
+        reuse_times.push_back(seconds_since(t0));
+      }
+      Row reused = r;
+      reused.renderer = "ours, reused image";
+      reused.renderer_id = "ours_reused";
+      reused.time_s = summarise_times(reuse_times);
       std::vector<double> ours = std::move(*image.find("U"));
       image = Image();
       c.sampled.push_back(sample(ours, c.pixels));
       c.rows.push_back(r);
+      c.sampled.push_back(c.sampled.back());
+      c.rows.push_back(reused);
 
       if (with_peer) {
         pm_uniform =
@@ -926,7 +941,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
   write_text_atomic(csv, csv_text(rows));
 
   std::vector<Series> series;
-  for (const char* id : {"ours", "plastimatch_exact", "plastimatch_uniform"}) {
+  for (const char* id : {"ours", "ours_reused", "plastimatch_exact", "plastimatch_uniform"}) {
     Series s;
     for (const Row& r : rows) {
       if (r.renderer_id != id) continue;
