@@ -56,6 +56,19 @@ Volume unit_grid(std::array<int64_t, 3> dims, std::mt19937_64& rng) {
   return make_volume(dims, Vec(1, 1, 1), Vec(0.5, 0.5, 0.5), Eigen::Matrix3d::Identity(), rng);
 }
 
+// A detector looking along +y (u = x, v = -z) with square pixels.
+Imager y_imager(const Vec& source, const Vec& center, int cols, int rows, double pixel_mm) {
+  Imager im;
+  im.source_w_mm = source;
+  im.center_w_mm = center;
+  im.u_w = Vec::UnitX();
+  im.v_w = Vec(0, 0, -1);
+  im.cols = cols;
+  im.rows = rows;
+  im.du_mm = im.dv_mm = pixel_mm;
+  return im;
+}
+
 double ray(const ExactCaster& caster, const Vec& a, const Vec& b, double* L = nullptr) {
   const RayIntegral r = caster.integrate(caster.T_grid_w(Pose{}), a, b);
   if (L) *L = r.L_mm;
@@ -366,14 +379,7 @@ TEST(ExactCaster, ThreadCountDeterminism) {
   std::mt19937_64 rng(15);
   const Volume v = make_volume({40, 37, 31}, Vec(1.1, 0.9, 1.3), Vec(-20, -15, -18), random_rotation(rng), rng);
   ExactCaster caster(v);
-  Imager im;
-  im.source_w_mm = Vec(0, -800, 0);
-  im.center_w_mm = Vec(0, 400, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = 97;
-  im.rows = 83;
-  im.du_mm = im.dv_mm = 1.3;
+  const Imager im = y_imager(Vec(0, -800, 0), Vec(0, 400, 0), 97, 83, 1.3);
   Pose pose;
   pose.values = {1.5, -2, 3, 10, -20, 5};
   RenderRequest req;
@@ -471,14 +477,7 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
 TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
   std::mt19937_64 rng(32);
   const Volume v = make_volume({23, 19, 29}, Vec(1.2, 0.8, 1.0), Vec(-12, -8, -15), random_rotation(rng), rng);
-  Imager im;
-  im.source_w_mm = Vec(5, -300, 2);
-  im.center_w_mm = Vec(0, 200, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = 45;  // not a multiple of the packet size
-  im.rows = 37;
-  im.du_mm = im.dv_mm = 1.7;
+  const Imager im = y_imager(Vec(5, -300, 2), Vec(0, 200, 0), 45, 37, 1.7);  // 45: not a multiple of 8
   Pose pose;
   pose.values = {2.5, -1, 3, 12, -7, 4};
   RenderRequest req;

@@ -960,6 +960,32 @@ TEST(TransgraphValueTypes, AFileWithAnUnknownValueTypeIsRefused) {
 // Layouts, path length, version-1 files
 // ---------------------------------------------------------------------------------
 
+// Two layouts of the fixture's table render identically (U, derivatives, valid) at random poses.
+void expect_same_renders(Fixture& f, const TransgraphTable& x, const TransgraphTable& y, uint64_t seed) {
+  const TransgraphRenderer r(f.tg);
+  RenderRequest req;
+  req.derivatives = true;
+  std::mt19937_64 rng(seed);
+  for (int n = 0; n < 3; ++n) {
+    const Pose pose = random_pose(rng);
+    const Image a = r.render_table(x, f.imager, pose, req), b = r.render_table(y, f.imager, pose, req);
+    for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
+  }
+}
+
+// Two layouts of one hand-made table interpolate identically (U and gradient) inside it.
+void expect_same_interpolation(const TransgraphTable& x, const TransgraphTable& y) {
+  for (double s : {-1.2, -0.4, 0.3})
+    for (double a : {-0.1, 0.0, 0.07}) {
+      double u1, u2, g1[4], g2[4];
+      const double t = 2.5, u = s + a, v = t + 0.02;
+      ASSERT_TRUE(x.interpolate(s, t, u, v, &u1, g1));
+      ASSERT_TRUE(y.interpolate(s, t, u, v, &u2, g2));
+      EXPECT_EQ(u1, u2);
+      for (int k = 0; k < 4; ++k) EXPECT_EQ(g1[k], g2[k]);
+    }
+}
+
 TEST(TransgraphLayout, BlockedIndexIsABijectionWithoutPadding) {
   for (int nk : {1, 2, 3, 7, 50})
     for (int nl : {1, 2, 3, 4, 5, 8, 9, 51}) {
@@ -985,27 +1011,11 @@ TEST(TransgraphLayout, BlockedAndNaiveRenderBitIdenticallyAndTheBuildIsOffsetMaj
   const TransgraphTable naive = relayout_transgraph(blocked, TransgraphLayout::kNaive);
   const TransgraphTable back = relayout_transgraph(naive, TransgraphLayout::kBlocked);
   ASSERT_EQ(0, std::memcmp(back.values, blocked.values, size_t(blocked.value_count) * sizeof(float)));
-  const TransgraphRenderer r(f.tg);
-  RenderRequest req;
-  req.derivatives = true;
-  std::mt19937_64 rng(7);
-  for (int n = 0; n < 3; ++n) {
-    const Pose pose = random_pose(rng);
-    const Image a = r.render_table(blocked, f.imager, pose, req), b = r.render_table(naive, f.imager, pose, req);
-    for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
-  }
+  expect_same_renders(f, blocked, naive, 7);
   // The multilinear table: both layouts reproduce it (the hand-made table is naive).
   TransgraphTable tb = small_table(multilinear);
   const TransgraphTable tbb = relayout_transgraph(tb, TransgraphLayout::kBlocked);
-  for (double s : {-1.2, -0.4, 0.3})
-    for (double a : {-0.1, 0.0, 0.07}) {
-      double u1, u2, g1[4], g2[4];
-      const double t = 2.5, u = s + a, v = t + 0.02;
-      ASSERT_TRUE(tb.interpolate(s, t, u, v, &u1, g1));
-      ASSERT_TRUE(tbb.interpolate(s, t, u, v, &u2, g2));
-      EXPECT_EQ(u1, u2);
-      for (int k = 0; k < 4; ++k) EXPECT_EQ(g1[k], g2[k]);
-    }
+  expect_same_interpolation(tb, tbb);
 }
 
 // Offset-major (header "Value layouts"): the index is a bijection onto the values, the table renders
@@ -1025,30 +1035,18 @@ TEST(TransgraphLayout, OffsetMajorIsABijectionAndRendersBitIdentically) {
           ASSERT_TRUE(x >= 0 && x < om.value_count);
           ASSERT_EQ(hit[static_cast<size_t>(x)]++, 0);
         }
+  expect_same_renders(f, built, om, 8);
   const TransgraphRenderer r(f.tg);
   RenderRequest req;
   req.derivatives = true;
   std::mt19937_64 rng(8);
-  for (int n = 0; n < 3; ++n) {
-    const Pose pose = random_pose(rng);
-    const Image a = r.render_table(built, f.imager, pose, req), b = r.render_table(om, f.imager, pose, req);
-    for (const auto& name : a.names) EXPECT_EQ(a.channel(name), b.channel(name)) << name;
-  }
   // Back to the sub-array layout: the same bytes.
   const TransgraphTable back = relayout_transgraph(om, built.layout);
   ASSERT_EQ(0, std::memcmp(back.values, built.values, size_t(built.value_count) * sizeof(float)));
   // The multilinear table (hand-made, naive) reproduced alike.
   TransgraphTable tb = small_table(multilinear, true);
   const TransgraphTable tom = relayout_transgraph(tb, TransgraphLayout::kOffsetMajor);
-  for (double s : {-1.2, -0.4, 0.3})
-    for (double a : {-0.1, 0.0, 0.07}) {
-      double u1, u2, g1[4], g2[4];
-      const double t = 2.5, u = s + a, v = t + 0.02;
-      ASSERT_TRUE(tb.interpolate(s, t, u, v, &u1, g1));
-      ASSERT_TRUE(tom.interpolate(s, t, u, v, &u2, g2));
-      EXPECT_EQ(u1, u2);
-      for (int k = 0; k < 4; ++k) EXPECT_EQ(g1[k], g2[k]);
-    }
+  expect_same_interpolation(tb, tom);
   // A build in the layout, written and read back (the index is rebuilt on load).
   TransgraphSettings st = f.settings;
   st.layout = "offset-major";
