@@ -473,6 +473,56 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
               ExactCaster(unit_grid({1, 1, 1}, rng)).simd() ? "yes" : "no, scalar path on this CPU");
 }
 
+// The packet path on the stiff geometries of ExactCasterStiff.*: extreme spacings (0.01 mm,
+// 50 mm), 1-voxel-thick volumes, distant sources, detectors behind the source, grazing rays
+// along a face: bit-identical to the one-ray path, and within 1e-12 of the Siddon reference.
+TEST(ExactCaster, PacketPathOnStiffGeometries) {
+  test::FpTrap trap;
+  std::mt19937_64 rng(33);
+  std::uniform_real_distribution<double> u(-1, 1);
+  struct Case {
+    std::array<int64_t, 3> dims;
+    double spacing, source_mm;
+  };
+  double worst = 0;
+  // Sources 3e3 to 1e4 voxels away: the grid coordinates of a source D voxels away carry ~D 1e-16
+  // voxel of rounding in double (the representation's limit, not the caster's), which a ray
+  // crossing one voxel of a thin volume sees whole.
+  for (const Case& k : {Case{{9, 7, 8}, 0.01, 1e2}, Case{{9, 7, 8}, 50.0, 5e5}, Case{{1, 6, 5}, 1.0, 3e3},
+                        Case{{6, 1, 1}, 2.0, 6e3}}) {
+    const Volume v = make_volume(k.dims, Vec(k.spacing, k.spacing, k.spacing), Vec::Zero(), random_rotation(rng), rng);
+    ExactCaster caster(v);
+    const Eigen::Affine3d T = caster.T_grid_w(Pose{});
+    const Vec c = v.center_ct_mm();
+    const double size = k.spacing * 10;
+    for (int batch = 0; batch < 40; ++batch) {
+      const Vec dir = Vec(u(rng), u(rng), u(rng)).normalized();
+      const Vec a_w = c - k.source_mm * dir;
+      Vec b_g[ExactCaster::kPacketSize], bw[ExactCaster::kPacketSize];
+      double len[ExactCaster::kPacketSize];
+      for (int l = 0; l < ExactCaster::kPacketSize; ++l) {
+        Vec& b_w = bw[l];
+        b_w = c + 0.5 * size * Vec(u(rng), u(rng), u(rng)) + 3.0 * size * dir;
+        if (batch % 4 == 1) b_w = a_w - (b_w - a_w);                      // detector behind the source
+        if (batch % 4 == 2) b_w = a_w + 2.0 * k.source_mm * Vec(dir.x(), dir.y(), 0.0);  // grazing / parallel
+        b_g[l] = T * b_w;
+        len[l] = (b_w - a_w).norm();
+      }
+      RayIntegral got[ExactCaster::kPacketSize];
+      caster.integrate_grid_packet(T * a_w, b_g, len, ExactCaster::kPacketSize, got);
+      for (int l = 0; l < ExactCaster::kPacketSize; ++l) {
+        const RayIntegral want = caster.integrate_grid(T * a_w, b_g[l], len[l]);
+        ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0) << k.spacing << " batch " << batch;
+        ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
+        worst = std::max(worst, rel_err(got[l].U, siddon_reference(v, a_w, bw[l], Eigen::Isometry3d::Identity()),
+                                                voxel_floor(v)));
+      }
+    }
+  }
+  EXPECT_LE(worst, 1e-12);
+  std::printf("[ packet ] stiff geometries: worst relative error vs Siddon %.2e\n", worst);
+}
+
 // render() (packets) equals one integrate_grid per pixel, SIMD on and off.
 TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
   std::mt19937_64 rng(32);
