@@ -18,6 +18,8 @@
 
 #include "reference/exact_caster.h"
 #include "reference/phantom.h"
+#include "reference/renderers.h"
+#include "src/image.h"
 #include "src/scene.h"
 #include "reference/trilinear.h"
 #include "src/error.h"
@@ -350,6 +352,48 @@ TEST(TransgraphEndToEnd, RenderIntoAReusedImageEqualsAFreshRender) {
   tgr.render_into(f.imager, inside, u_only, reused);
   EXPECT_EQ(reused.names, (std::vector<std::string>{"U", "valid"}));
   EXPECT_EQ(reused.channels, tgr.render(f.imager, inside, u_only).channels);
+}
+
+// Against the golden derivative images of golden/ (trilinear, euler and quaternion poses with a
+// rotation centre): a Transgraph built around each golden pose renders U and every dU/d<parameter>
+// close to the golden channel (interpolation error only), every pixel valid.
+TEST(TransgraphEndToEnd, MatchesTheGoldenDerivativeImages) {
+  const std::filesystem::path golden = std::filesystem::path(DRRLAB_SOURCE_DIR) / "golden";
+  for (const char* name : {"ellipsoids_trilinear_derivatives_euler", "ellipsoids_trilinear_derivatives_quaternion"}) {
+    SCOPED_TRACE(name);
+    const Scene scene = read_scene_file(golden / "scenes" / (std::string(name) + ".json"));
+    const SceneData data = load_scene_data(scene);
+    ASSERT_TRUE(data.mu.has_value());
+    const std::vector<ExrPart> want = read_exr(golden / (std::string(name) + ".exr"));
+    TransgraphSettings st;
+    st.nominal_pose = scene.poses[0];
+    for (size_t n = 0; n < st.nominal_pose.values.size(); ++n)
+      st.pose_range.push_back(st.nominal_pose.parameterization == PoseParameterization::Quaternion ? std::array<double, 2>{-0.02, 0.02}
+                                                                                 : std::array<double, 2>{-2, 2});
+    st.c0_spacing_mm = 1.0;  // a third of the voxel spacing: the derivatives' accuracy is set by C0
+    TransgraphBuildOptions quiet;
+    quiet.progress = quiet.verbose = false;
+    const Transgraph tg = build_transgraph(*data.mu, scene.imagers, st, quiet);
+    const TransgraphRenderer r(tg);
+    RenderRequest req;
+    req.derivatives = true;
+    const Image got = r.render(scene.imagers[0], scene.poses[0], req);
+    const Image& ref = want[0].image;
+    for (double v : got.channel("valid")) ASSERT_EQ(v, 1.0);
+    for (const std::string& ch : ref.names) {
+      const auto& a = got.channel(ch);
+      const auto& b = ref.channel(ch);
+      double lo = 1e300, hi = -1e300, sq = 0;
+      for (size_t p = 0; p < b.size(); ++p) {
+        lo = std::min(lo, b[p]), hi = std::max(hi, b[p]);
+        sq += (a[p] - b[p]) * (a[p] - b[p]);
+      }
+      const double rms_of_range = std::sqrt(sq / static_cast<double>(b.size())) / (hi - lo);
+      std::printf("[ golden ] %s %-10s RMS error %.3f %% of the golden range\n", name, ch.c_str(), 100 * rms_of_range);
+      // Measured: U 0.06 %, derivatives 0.7 to 2.3 % (1.4x more at C0 1.5 mm: interpolation error).
+      EXPECT_LT(rms_of_range, ch == "U" ? 0.005 : 0.03) << ch;
+    }
+  }
 }
 
 TEST(TransgraphEndToEnd, SpeedAgainstTheExactCaster) {
