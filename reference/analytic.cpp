@@ -1,7 +1,5 @@
 #include "reference/analytic.h"
 
-#include <tbb/blocked_range2d.h>
-#include <tbb/parallel_for.h>
 
 #include <vector>
 
@@ -33,30 +31,25 @@ Image AnalyticRenderer::render(const Imager& imager, const Pose& pose, const Ren
     J = pose_jacobian(pose);
     for (size_t n = 0; n < dU.size(); ++n) da_ct.push_back(J.dp_ct(n, imager.source_w_mm));
   }
-  tbb::parallel_for(tbb::blocked_range2d<int>(0, imager.rows, 8, 0, imager.cols, 64),
-                    [&](const tbb::blocked_range2d<int>& tile) {
-                      for (int r = tile.rows().begin(); r < tile.rows().end(); ++r)
-                        for (int c = tile.cols().begin(); c < tile.cols().end(); ++c) {
-                          const Eigen::Vector3d p_w = imager.pixel_center_w(c, r);
-                          const Eigen::Vector3d b_ct = T_ct_w * p_w;
-                          const size_t n = static_cast<size_t>(r) * imager.cols + c;
-                          if (!dU.empty()) {
-                            // One gradient per ray, then two dot products per parameter.
-                            Eigen::Vector3d grad_a, grad_b;
-                            const double u = phantom_.line_integral_gradient(a_ct, b_ct, grad_a, grad_b);
-                            if (U) (*U)[n] = u;
-                            for (size_t k = 0; k < dU.size(); ++k)
-                              (*dU[k])[n] = grad_a.dot(da_ct[k]) + grad_b.dot(J.dp_ct(k, p_w));
-                          } else if (U) {
-                            (*U)[n] = phantom_.line_integral(a_ct, b_ct);
-                          }
-                          if (L) (*L)[n] = phantom_.path_length(a_ct, b_ct);
-                        }
-                      const int64_t pixels =
-                          static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
-                      if (stats) stats->rays += pixels;
-                      if (request.progress) request.progress->add(pixels);
-                    });
+  for_each_tile(imager.rows, imager.cols, request, stats, [&](const auto& rows, const auto& cols) {
+    for (int r = rows.begin(); r < rows.end(); ++r)
+      for (int c = cols.begin(); c < cols.end(); ++c) {
+        const Eigen::Vector3d p_w = imager.pixel_center_w(c, r);
+        const Eigen::Vector3d b_ct = T_ct_w * p_w;
+        const size_t n = static_cast<size_t>(r) * imager.cols + c;
+        if (!dU.empty()) {
+          // One gradient per ray, then two dot products per parameter.
+          Eigen::Vector3d grad_a, grad_b;
+          const double u = phantom_.line_integral_gradient(a_ct, b_ct, grad_a, grad_b);
+          if (U) (*U)[n] = u;
+          for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] = grad_a.dot(da_ct[k]) + grad_b.dot(J.dp_ct(k, p_w));
+        } else if (U) {
+          (*U)[n] = phantom_.line_integral(a_ct, b_ct);
+        }
+        if (L) (*L)[n] = phantom_.path_length(a_ct, b_ct);
+      }
+    return int64_t{0};
+  });
   return image;
 }
 

@@ -1,7 +1,5 @@
 #include "exact_caster.h"
 
-#include <tbb/blocked_range2d.h>
-#include <tbb/parallel_for.h>
 
 #include <algorithm>
 #include <cmath>
@@ -676,38 +674,31 @@ void ExactCaster::render_into(const Imager& imager, const Pose& pose, const Rend
   const Eigen::Affine3d T = T_grid_w(pose);
   const Eigen::Vector3d a_g = T * imager.source_w_mm;
   const int cols = imager.cols;
-  tbb::parallel_for(
-      tbb::blocked_range2d<int>(0, imager.rows, 8, 0, cols, 64),
-      [&](const tbb::blocked_range2d<int>& tile) {
-        int64_t steps = 0;
-        Eigen::Vector3d b_g[kPacketSize];
-        double length[kPacketSize];
-        RayIntegral ray[kPacketSize];
-        for (int r = tile.rows().begin(); r < tile.rows().end(); ++r)
-          for (int c0 = tile.cols().begin(); c0 < tile.cols().end(); c0 += kPacketSize) {
-            // Eight neighbouring pixels of a row at once (the value of a pixel does not
-            // depend on its packet: see slab_traverse).
-            const int count = std::min(kPacketSize, tile.cols().end() - c0);
-            for (int l = 0; l < count; ++l) {
-              const Eigen::Vector3d p_w = imager.pixel_center_w(c0 + l, r);
-              b_g[l] = T * p_w;
-              length[l] = (p_w - imager.source_w_mm).norm();
-            }
-            integrate_grid_packet(a_g, b_g, length, count, ray);
-            for (int l = 0; l < count; ++l) {
-              const size_t n = static_cast<size_t>(r) * cols + c0 + l;
-              if (U) (*U)[n] = ray[l].U;
-              if (L) (*L)[n] = ray[l].L_mm;
-              steps += ray[l].steps;
-            }
-          }
-        const int64_t pixels = static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
-        if (stats) {
-          stats->rays += pixels;
-          stats->voxel_steps += steps;
+  for_each_tile(imager.rows, cols, request, stats, [&](const auto& rows, const auto& tile_cols) {
+    int64_t steps = 0;
+    Eigen::Vector3d b_g[kPacketSize];
+    double length[kPacketSize];
+    RayIntegral ray[kPacketSize];
+    for (int r = rows.begin(); r < rows.end(); ++r)
+      for (int c0 = tile_cols.begin(); c0 < tile_cols.end(); c0 += kPacketSize) {
+        // Eight neighbouring pixels of a row at once (the value of a pixel does not
+        // depend on its packet: see slab_traverse).
+        const int count = std::min(kPacketSize, tile_cols.end() - c0);
+        for (int l = 0; l < count; ++l) {
+          const Eigen::Vector3d p_w = imager.pixel_center_w(c0 + l, r);
+          b_g[l] = T * p_w;
+          length[l] = (p_w - imager.source_w_mm).norm();
         }
-        if (request.progress) request.progress->add(pixels);
-      });
+        integrate_grid_packet(a_g, b_g, length, count, ray);
+        for (int l = 0; l < count; ++l) {
+          const size_t n = static_cast<size_t>(r) * cols + c0 + l;
+          if (U) (*U)[n] = ray[l].U;
+          if (L) (*L)[n] = ray[l].L_mm;
+          steps += ray[l].steps;
+        }
+      }
+    return steps;
+  });
 }
 
 }  // namespace drrlab

@@ -1,7 +1,5 @@
 #include "renderers.h"
 
-#include <tbb/blocked_range2d.h>
-#include <tbb/parallel_for.h>
 
 #include "reference/exact_caster.h"
 #include "reference/transgraph.h"

@@ -4,7 +4,6 @@
 #include <sys/mman.h>
 #include <sys/stat.h>
 #include <tbb/blocked_range.h>
-#include <tbb/blocked_range2d.h>
 #include <tbb/info.h>
 #include <tbb/parallel_for.h>
 #include <unistd.h>
@@ -998,9 +997,9 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   // Templated on the value type and layout (with_table): no per-sample branch on them.
   with_table(tb, [&](const auto& values, auto layout_tag) {
     constexpr TransgraphLayout kLayout = decltype(layout_tag)::value;
-    tbb::parallel_for(tbb::blocked_range2d<int>(0, H, 8, 0, W, 64), [&](const tbb::blocked_range2d<int>& r) {
-      for (int row = r.rows().begin(); row < r.rows().end(); ++row)
-        for (int col = r.cols().begin(); col < r.cols().end(); ++col) {
+    for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {
+      for (int row = rows.begin(); row < rows.end(); ++row)
+        for (int col = cols.begin(); col < cols.end(); ++col) {
           const size_t px = static_cast<size_t>(row) * W + col;
           const Vec3 p3 = e0 + col * eu + row * ev;
           const Vec3 d = p3 - p0;
@@ -1054,9 +1053,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
             for (size_t n = 0; n < P; ++n) dU_ch[n][px] = 0.0;
           valid_ch[px] = valid ? 1.0 : 0.0;
         }
-      const int64_t count = static_cast<int64_t>(r.rows().size()) * r.cols().size();
-      if (stats) stats->rays += count;
-      if (request.progress) request.progress->add(count);
+      return int64_t{0};
     });
   });
 }

@@ -1,7 +1,5 @@
 #include "trilinear.h"
 
-#include <tbb/blocked_range2d.h>
-#include <tbb/parallel_for.h>
 
 #include <algorithm>
 #include <cmath>
@@ -350,26 +348,19 @@ void render_image(const Imager& imager, const Pose& pose, const RenderRequest& r
   if (request.derivatives)
     for (const auto& name : params) dU.push_back(image.find("dU/d" + name));
   const int cols = imager.cols;
-  tbb::parallel_for(tbb::blocked_range2d<int>(0, imager.rows, 8, 0, cols, 64),
-                    [&](const tbb::blocked_range2d<int>& tile) {
-                      int64_t steps = 0;
-                      for (int r = tile.rows().begin(); r < tile.rows().end(); ++r)
-                        for (int c = tile.cols().begin(); c < tile.cols().end(); ++c) {
-                          const RayOut out = ray(imager.pixel_center_w(c, r));
-                          const size_t n = static_cast<size_t>(r) * cols + c;
-                          if (U) (*U)[n] = out.U;
-                          if (L) (*L)[n] = out.L_mm;
-                          for (size_t p = 0; p < dU.size(); ++p) (*dU[p])[n] = out.dU[p];
-                          steps += out.steps;
-                        }
-                      const int64_t pixels =
-                          static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
-                      if (stats) {
-                        stats->rays += pixels;
-                        stats->voxel_steps += steps;
-                      }
-                      if (request.progress) request.progress->add(pixels);
-                    });
+  for_each_tile(imager.rows, cols, request, stats, [&](const auto& rows, const auto& tile_cols) {
+    int64_t steps = 0;
+    for (int r = rows.begin(); r < rows.end(); ++r)
+      for (int c = tile_cols.begin(); c < tile_cols.end(); ++c) {
+        const RayOut out = ray(imager.pixel_center_w(c, r));
+        const size_t n = static_cast<size_t>(r) * cols + c;
+        if (U) (*U)[n] = out.U;
+        if (L) (*L)[n] = out.L_mm;
+        for (size_t p = 0; p < dU.size(); ++p) (*dU[p])[n] = out.dU[p];
+        steps += out.steps;
+      }
+    return steps;
+  });
 }
 
 // Component-wise (Eigen's allFinite() computes x - x, which raises FE_INVALID on inf).

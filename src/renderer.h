@@ -6,6 +6,9 @@
 // render.method names to implementations lives in reference/renderers.h.
 #pragma once
 
+#include <tbb/blocked_range2d.h>
+#include <tbb/parallel_for.h>
+
 #include <atomic>
 #include <cstdint>
 #include <string>
@@ -43,6 +46,23 @@ class Renderer {
     out = render(imager, pose, request, stats);
   }
 };
+
+// The renderers' parallel loop: 8 x 64 pixel tiles over TBB. Each pixel is computed by the
+// renderer alone (no shared accumulator), so images do not depend on the tiling or the thread
+// count. body(rows, cols) renders one tile (tbb::blocked_range<int> each) and returns its voxel
+// steps (0 where not counted); the tile's pixels are then added to stats and the progress bar.
+template <class Body>
+void for_each_tile(int rows, int cols, const RenderRequest& request, RenderStats* stats, const Body& body) {
+  tbb::parallel_for(tbb::blocked_range2d<int>(0, rows, 8, 0, cols, 64), [&](const tbb::blocked_range2d<int>& tile) {
+    const int64_t steps = body(tile.rows(), tile.cols());
+    const int64_t pixels = static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
+    if (stats) {
+      stats->rays += pixels;
+      stats->voxel_steps += steps;
+    }
+    if (request.progress) request.progress->add(pixels);
+  });
+}
 
 // Photon fluence of eq. 3.7, f = f0 (r0 / |p3 - p0|)^2 exp(-U), as channel "fluence".
 void add_fluence_channel(Image& image, const Imager& imager, double f0, double r0_mm);
