@@ -948,29 +948,38 @@ TEST(TransgraphValueTypes, RenderErrorAgainstFloat32FileSizeAndTime) {
   }
 }
 
-TEST(TransgraphValueTypes, ShardsMergeByteIdenticallyForEveryValueType) {
+// Every value type (in the default layout, offset-major) and the sub-array layouts (whose shard
+// slices are runs of values; float32): merged shards are byte-identical to a single build.
+TEST(TransgraphValueTypes, ShardsMergeByteIdenticallyForEveryValueTypeAndLayout) {
   const ShardScene sc;
   const auto dir = test::scratch_dir();
-  for (const char* name : {"float16", "quantised16"}) {
+  for (const auto& [type, layout] : {std::pair{"float16", "offset-major"}, std::pair{"quantised16", "offset-major"},
+                                     std::pair{"float32", "blocked"}, std::pair{"float32", "naive"}}) {
+    const std::string name = std::string(type) + "_" + layout;
     SCOPED_TRACE(name);
     TransgraphSettings st = sc.settings;
-    st.value_type = name;
+    st.value_type = type;
+    st.layout = layout;
     const Transgraph single = sc.build(0, 0, &st);
-    for (const auto& tb : single.tables) EXPECT_EQ(std::string(to_string(tb.value_type)), name);
-    // The same values as converting the float32 build.
-    const Transgraph conv = converted(sc.build(), single.tables[0].value_type);
-    for (size_t t = 0; t < single.tables.size(); ++t) {
-      EXPECT_EQ(single.tables[t].value_scale, conv.tables[t].value_scale);
-      EXPECT_EQ(0, std::memcmp(single.tables[t].values16, conv.tables[t].values16,
-                               size_t(single.tables[t].value_count) * sizeof(uint16_t)));
+    for (const auto& tb : single.tables) {
+      EXPECT_EQ(std::string(to_string(tb.value_type)), type);
+      EXPECT_EQ(std::string(to_string(tb.layout)), layout);
     }
-    const auto single_file = dir / (std::string("single_") + name + ".tg");
+    if (std::string(type) != "float32") {  // the same values as converting the float32 build
+      const Transgraph conv = converted(sc.build(), single.tables[0].value_type);
+      for (size_t t = 0; t < single.tables.size(); ++t) {
+        EXPECT_EQ(single.tables[t].value_scale, conv.tables[t].value_scale);
+        EXPECT_EQ(0, std::memcmp(single.tables[t].values16, conv.tables[t].values16,
+                                 size_t(single.tables[t].value_count) * sizeof(uint16_t)));
+      }
+    }
+    const auto single_file = dir / ("single_" + name + ".tg");
     write_transgraph(single_file, single, sc.imagers, sc.mu);
     const std::string single_bytes = test::read_text(single_file);
     for (const int32_t count : {1, 3, single.tables[0].nt + 3}) {
       SCOPED_TRACE("N = " + std::to_string(count));
-      const auto files = sc.write_shards(dir, count, std::string(name) + std::to_string(count) + "_", &st);
-      const auto merged = dir / (std::string("merged_") + name + std::to_string(count) + ".tg");
+      const auto files = sc.write_shards(dir, count, name + std::to_string(count) + "_", &st);
+      const auto merged = dir / ("merged_" + name + std::to_string(count) + ".tg");
       EXPECT_EQ(merge_transgraph_shards(merged, files), count);
       EXPECT_TRUE(test::read_text(merged) == single_bytes) << "merged file differs from the single build";
     }
@@ -1121,26 +1130,6 @@ TEST(TransgraphLayout, OffsetMajorIsABijectionAndRendersBitIdentically) {
     } catch (const Error& e) {
       EXPECT_NE(std::string(e.what()).find("separable"), std::string::npos) << e.what();
     }
-  }
-}
-
-// Shards of the sub-array layouts (their slices are runs of values) merge byte-identically too;
-// offset-major, the default, is covered by TransgraphShards.* and TransgraphValueTypes.*.
-TEST(TransgraphLayout, BlockedAndNaiveShardsMergeByteIdentically) {
-  const ShardScene sc;
-  const auto dir = test::scratch_dir();
-  for (const char* layout : {"blocked", "naive"}) {
-    SCOPED_TRACE(layout);
-    TransgraphSettings st = sc.settings;
-    st.layout = layout;
-    const Transgraph single = sc.build(0, 0, &st);
-    const auto single_file = dir / (std::string("single_") + layout + ".tg");
-    write_transgraph(single_file, single, sc.imagers, sc.mu);
-    const auto files = sc.write_shards(dir, 3, std::string(layout) + "_", &st);
-    const auto merged = dir / (std::string("merged_") + layout + ".tg");
-    EXPECT_EQ(merge_transgraph_shards(merged, files), 3);
-    EXPECT_TRUE(test::read_text(merged) == test::read_text(single_file)) << "merged file differs";
-    EXPECT_EQ(read_transgraph_header(merged)["tables"][0]["layout"], layout);
   }
 }
 
