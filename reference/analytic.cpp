@@ -7,20 +7,14 @@
 
 namespace drrlab {
 
-Image AnalyticRenderer::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                               RenderStats* stats) const {
-  Image image(imager.cols, imager.rows);
-  if (request.want_U) image.add_channel("U");
-  if (request.want_L) image.add_channel("L");
-  const std::vector<std::string> names = pose.parameter_names();
-  if (request.derivatives)
-    for (const std::string& name : names) image.add_channel("dU/d" + name);
-  // Channel pointers only after every add_channel (adding may move the channel objects).
+void AnalyticRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                                   Image& image, RenderStats* stats) const {
+  image.reset(imager.cols, imager.rows, render_channel_names(request, pose));  // every pixel is written below
   std::vector<double>* U = image.find("U");
   std::vector<double>* L = image.find("L");
   std::vector<std::vector<double>*> dU;
   if (request.derivatives)
-    for (const std::string& name : names) dU.push_back(image.find("dU/d" + name));
+    for (const std::string& name : pose.parameter_names()) dU.push_back(image.find("dU/d" + name));
 
   const Eigen::Isometry3d T_ct_w = pose.T_ct_w();
   const Eigen::Vector3d a_ct = T_ct_w * imager.source_w_mm;
@@ -50,7 +44,6 @@ Image AnalyticRenderer::render(const Imager& imager, const Pose& pose, const Ren
       }
     return int64_t{0};
   });
-  return image;
 }
 
 }  // namespace drrlab

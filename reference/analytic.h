@@ -30,8 +30,8 @@ class AnalyticRenderer : public Renderer {
   // Keeps a reference to `phantom`, which must outlive the renderer.
   explicit AnalyticRenderer(const EllipsoidPhantom& phantom) : phantom_(phantom) {}
   std::string method() const override { return "analytic"; }
-  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-               RenderStats* stats = nullptr) const override;
+  void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
+                   RenderStats* stats = nullptr) const override;
 
  private:
   const EllipsoidPhantom& phantom_;

@@ -652,23 +652,13 @@ void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen:
   for (int l = 0; l < count; ++l) out[l] = integrate_grid(a_g, b_g[l], length_w_mm[l]);
 }
 
-Image ExactCaster::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                          RenderStats* stats) const {
-  Image image;
-  render_into(imager, pose, request, image, stats);
-  return image;
-}
-
 void ExactCaster::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& image,
                               RenderStats* stats) const {
   if (request.derivatives)
     fail("render.derivatives",
          "the exact caster integrates a piecewise-constant field, whose pose derivative is a distribution "
          "(jumps at voxel faces), not an image; use method \"trilinear\", \"sampled\" or \"analytic\"");
-  std::vector<std::string> names;
-  if (request.want_U) names.push_back("U");
-  if (request.want_L) names.push_back("L");
-  image.reset(imager.cols, imager.rows, names);  // every pixel is written below
+  image.reset(imager.cols, imager.rows, render_channel_names(request, pose));  // every pixel is written below
   std::vector<double>* U = request.want_U ? image.find("U") : nullptr;
   std::vector<double>* L = request.want_L ? image.find("L") : nullptr;
   const Eigen::Affine3d T = T_grid_w(pose);

@@ -45,8 +45,6 @@ class ExactCaster : public Renderer {
   // Keeps a reference to `mu` (1/mm), which must outlive the caster.
   explicit ExactCaster(const Volume& mu);
   std::string method() const override { return "exact"; }
-  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-               RenderStats* stats = nullptr) const override;
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
 

@@ -917,11 +917,6 @@ Transgraph build_transgraph(const Volume& mu, const std::vector<Imager>& imagers
 // Rendering
 // ---------------------------------------------------------------------------------
 
-Image TransgraphRenderer::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                                 RenderStats* stats) const {
-  return render_table(tg_.table_for(imager.name), imager, pose, request, stats);
-}
-
 void TransgraphRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                      Image& out, RenderStats* stats) const {
   render_table_into(tg_.table_for(imager.name), imager, pose, request, out, stats);
@@ -949,10 +944,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   const int W = imager.cols, H = imager.rows;
   const auto names = pose.parameter_names();
   const size_t P = request.derivatives ? names.size() : 0;
-  std::vector<std::string> channel_names;
-  if (request.want_U) channel_names.push_back("U");
-  if (request.want_L) channel_names.push_back("L");
-  for (size_t n = 0; n < P; ++n) channel_names.push_back("dU/d" + names[n]);
+  std::vector<std::string> channel_names = render_channel_names(request, pose);
   channel_names.push_back("valid");
   image.reset(W, H, channel_names);  // every pixel of every channel is written below
   // Pointers only once every channel exists (adding one may move the others).
@@ -977,22 +969,16 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   const double box_hi[3] = {static_cast<double>(tb.dims[0]), static_cast<double>(tb.dims[1]),
                             static_cast<double>(tb.dims[2])};
   // The pixel end's derivative in TG, dd_n = R_tg_ct dp_ct(n, p3_w) - dp0_n, is affine in (col, row) too:
-  // dd_n = D0_n + col Du_n + row Dv_n.
-  std::vector<Vec3> D0(P), Du(P), Dv(P);
+  // dd_n = D0_n + col Du_n + row Dv_n. Per parameter, 12 plain doubles: D0, Du, Dv, dp0.
+  std::vector<double> dJ(12 * P);
   for (size_t n = 0; n < P; ++n) {
-    D0[n] = R_tg_ct * jac.dp_ct(n, imager.pixel_center_w(0, 0)) - dp0[n];
-    Du[n] = R_tg_ct * (jac.dR[n] * (imager.du_mm * imager.u_w));
-    Dv[n] = R_tg_ct * (jac.dR[n] * (imager.dv_mm * imager.v_w));
+    const Vec3 part[4] = {R_tg_ct * jac.dp_ct(n, imager.pixel_center_w(0, 0)) - dp0[n],
+                          R_tg_ct * (jac.dR[n] * (imager.du_mm * imager.u_w)),
+                          R_tg_ct * (jac.dR[n] * (imager.dv_mm * imager.v_w)), dp0[n]};
+    for (int q = 0; q < 4; ++q)
+      for (int c = 0; c < 3; ++c) dJ[12 * n + 3 * q + c] = part[q][c];
   }
   const double inv_ds = 1.0 / tb.ds_mm, inv_dc = 1.0 / tb.dc_mm;
-  std::vector<double> dJ(12 * P);
-  for (size_t n = 0; n < P; ++n)
-    for (int c = 0; c < 3; ++c) {
-      dJ[12 * n + c] = D0[n][c];
-      dJ[12 * n + 3 + c] = Du[n][c];
-      dJ[12 * n + 6 + c] = Dv[n][c];
-      dJ[12 * n + 9 + c] = dp0[n][c];
-    }
 
   // Templated on the value type and layout (with_table): no per-sample branch on them.
   with_table(tb, [&](const auto& values, auto layout_tag) {

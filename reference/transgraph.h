@@ -129,7 +129,7 @@ inline size_t transgraph_value_bytes(TransgraphValueType type) {
 
 // binary16 -> binary32: exact for every bit pattern (subnormals, signed zeros, inf; NaN stays NaN
 // with its sign and payload shifted into the float's top payload bits).
-[[gnu::always_inline]] inline float half_to_float(uint16_t h) {
+inline float half_to_float(uint16_t h) {
   const uint32_t sign = static_cast<uint32_t>(h & 0x8000u) << 16;
   const uint32_t em = h & 0x7fffu;
   uint32_t bits;
@@ -340,8 +340,6 @@ class TransgraphRenderer : public Renderer {
   // Keeps a reference to `tg`, which must outlive the renderer.
   explicit TransgraphRenderer(const Transgraph& tg) : tg_(tg) {}
   std::string method() const override { return "transgraph"; }
-  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-               RenderStats* stats = nullptr) const override;
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
   // Renders with an explicit table (tests, benchmarks).

@@ -336,12 +336,7 @@ template <typename RayFn>
 void render_image(const Imager& imager, const Pose& pose, const RenderRequest& request, RenderStats* stats,
                   const RayFn& ray, Image& image) {
   const std::vector<std::string> params = pose.parameter_names();
-  std::vector<std::string> names;
-  if (request.want_U) names.push_back("U");
-  if (request.want_L) names.push_back("L");
-  if (request.derivatives)
-    for (const auto& name : params) names.push_back("dU/d" + name);
-  image.reset(imager.cols, imager.rows, names);
+  image.reset(imager.cols, imager.rows, render_channel_names(request, pose));
   std::vector<double>* U = request.want_U ? image.find("U") : nullptr;
   std::vector<double>* L = request.want_L ? image.find("L") : nullptr;
   std::vector<std::vector<double>*> dU;
@@ -449,13 +444,6 @@ RayOut integrator_ray(const TrilinearField& field, const TrilinearField::Frame& 
 
 }  // namespace
 
-Image TrilinearIntegrator::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                                  RenderStats* stats) const {
-  Image image;
-  render_into(imager, pose, request, image, stats);
-  return image;
-}
-
 void TrilinearIntegrator::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                       Image& out, RenderStats* stats) const {
   const TrilinearField::Frame fr = field_.frame(pose);
@@ -503,13 +491,6 @@ RayOut sampler_ray(const TrilinearField& field, const TrilinearField::Frame& fr,
 }
 
 }  // namespace
-
-Image FixedStepSampler::render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                               RenderStats* stats) const {
-  Image image;
-  render_into(imager, pose, request, image, stats);
-  return image;
-}
 
 void FixedStepSampler::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                    Image& out, RenderStats* stats) const {

@@ -146,8 +146,6 @@ class TrilinearIntegrator : public Renderer {
   explicit TrilinearIntegrator(const Volume& mu) : field_(mu) {}
   std::string method() const override { return "trilinear"; }
   // Channels: U (want_U), L (want_L), then dU/d<parameter> (derivatives).
-  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-               RenderStats* stats = nullptr) const override;
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
 
@@ -166,8 +164,6 @@ class FixedStepSampler : public Renderer {
   // step_voxels: the step in units of the smallest voxel spacing (> 0 and finite).
   FixedStepSampler(const Volume& mu, double step_voxels);
   std::string method() const override { return "sampled"; }
-  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-               RenderStats* stats = nullptr) const override;
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
   TrilinearRay integrate(const Pose& pose, const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w,

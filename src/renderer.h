@@ -12,6 +12,7 @@
 #include <atomic>
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include "image.h"
 #include "imaging_model.h"
@@ -35,17 +36,29 @@ class Renderer {
  public:
   virtual ~Renderer() = default;
   virtual std::string method() const = 0;
-  // Channels appear in the order U, L (those requested).
-  virtual Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
-                       RenderStats* stats = nullptr) const = 0;
-  // The same image, into `out`: renderers that override it reuse out's buffers when it already
-  // holds the same channels (Image::reset), as a loop over many poses (registration,
-  // benchmarks) wants. The default renders a new image and moves it in.
+  // Renders into `out`, reusing its buffers when it already holds the same channels at the same
+  // size (Image::reset), as a loop over many poses (registration, benchmarks) wants: fresh ones
+  // cost a page fault per 4 KiB. Channels in the order of render_channel_names (those requested).
   virtual void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
-                           RenderStats* stats = nullptr) const {
-    out = render(imager, pose, request, stats);
+                           RenderStats* stats = nullptr) const = 0;
+  // The same, into a new image.
+  Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
+               RenderStats* stats = nullptr) const {
+    Image image;
+    render_into(imager, pose, request, image, stats);
+    return image;
   }
 };
+
+// The channels a request asks for, in their order: U, L, then dU/d<parameter> of the pose.
+inline std::vector<std::string> render_channel_names(const RenderRequest& request, const Pose& pose) {
+  std::vector<std::string> names;
+  if (request.want_U) names.push_back("U");
+  if (request.want_L) names.push_back("L");
+  if (request.derivatives)
+    for (const std::string& p : pose.parameter_names()) names.push_back("dU/d" + p);
+  return names;
+}
 
 // The renderers' parallel loop: 8 x 64 pixel tiles over TBB. Each pixel is computed by the
 // renderer alone (no shared accumulator), so images do not depend on the tiling or the thread
