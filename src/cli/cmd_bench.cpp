@@ -89,12 +89,11 @@ double seconds_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
+double median(std::vector<double> v);
 // The statistic of the timed repeats: the minimum by default (the least disturbed run; these
 // machines are shared and noisy, and both renderers are summarised the same way), or the median.
-bool g_use_median = false;
-double median(std::vector<double> v);
-double summarise_times(const std::vector<double>& v) {
-  return g_use_median ? median(v) : *std::min_element(v.begin(), v.end());
+double summarise_times(const std::vector<double>& v, bool use_median) {
+  return use_median ? median(v) : *std::min_element(v.begin(), v.end());
 }
 
 double median(std::vector<double> v) {
@@ -467,7 +466,8 @@ double parse_seconds(const std::string& log, const std::string& key, const std::
 }
 
 PlastimatchRun run_plastimatch(const fs::path& exe, const std::string& algorithm, int n, const Vec3& iso,
-                               const fs::path& mha, const fs::path& dir, int repeat, int threads) {
+                               const fs::path& mha, const fs::path& dir, int repeat, int threads,
+                               bool use_median) {
   PlastimatchRun res;
   const fs::path prefix = dir / (algorithm + "_" + std::to_string(n) + "_");
   const fs::path log_path = dir / (algorithm + "_" + std::to_string(n) + ".log");
@@ -498,8 +498,8 @@ PlastimatchRun run_plastimatch(const fs::path& exe, const std::string& algorithm
                       ? parse_seconds(log, "I/O time:", log_path.string())
                       : 0.0);
   }
-  res.total_s = summarise_times(totals);
-  res.io_s = summarise_times(ios);
+  res.total_s = summarise_times(totals, use_median);
+  res.io_s = summarise_times(ios, use_median);
 
   res.pfm = prefix.string() + "0000.pfm";
   res.projection = read_projection_file(prefix.string() + "0000.txt");
@@ -646,7 +646,6 @@ void print_table(const std::vector<Row>& rows) {
 // ---------------------------------------------------------------------------------
 
 void run_bench_exact(const BenchOptions& opt, const Common& common) {
-  g_use_median = opt.median;
   const auto guard = apply_common(common);
   const auto start = std::chrono::steady_clock::now();
   fs::path data_dir = opt.data;
@@ -740,7 +739,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
       c.imager = nominal_ap_imager(iso, n);
       PlastimatchRun pm_exact, pm_uniform;
       if (with_peer) {
-        pm_exact = run_plastimatch(exe, "exact", n, iso, mha, scratch->path(), opt.repeat, common.threads);
+        pm_exact = run_plastimatch(exe, "exact", n, iso, mha, scratch->path(), opt.repeat, common.threads, opt.median);
         const std::string ctx = c.name + " N=" + std::to_string(n) + ": plastimatch projection file";
         c.imager = imager_from_projection(pm_exact.projection, n, n, ctx);
         // The requested view, as we understand plastimatch's options: if this fails, the
@@ -774,7 +773,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
       r.n = n;
       r.renderer = "ours (exact)";
       r.renderer_id = "ours";
-      r.time_s = summarise_times(times);
+      r.time_s = summarise_times(times, opt.median);
       r.rays = rays;
       r.voxel_steps = steps;
       r.stride = c.stride;
@@ -795,7 +794,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
       Row reused = r;
       reused.renderer = "ours, reused image";
       reused.renderer_id = "ours_reused";
-      reused.time_s = summarise_times(reuse_times);
+      reused.time_s = summarise_times(reuse_times, opt.median);
       std::vector<double> ours = std::move(*image.find("U"));
       image = Image();
       c.sampled.push_back(sample(ours, c.pixels));
@@ -805,7 +804,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
 
       if (with_peer) {
         pm_uniform =
-            run_plastimatch(exe, "uniform", n, iso, mha, scratch->path(), opt.repeat, common.threads);
+            run_plastimatch(exe, "uniform", n, iso, mha, scratch->path(), opt.repeat, common.threads, opt.median);
         {
           const std::vector<double> U = load_plastimatch_image(pm_exact.pfm, n);
           // Guard against a plastimatch whose conventions differ from the one verified
@@ -897,7 +896,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
   std::printf(
       "drrlab bench exact: AP view, source %.0f mm from the volume centre, detector at %.0f mm, "
       "%.1f mm square; %s of %d run(s)\n",
-      kSourceToIsoMm, kSourceToDetMm, kDetectorMm, g_use_median ? "median" : "minimum", opt.repeat);
+      kSourceToIsoMm, kSourceToDetMm, kDetectorMm, opt.median ? "median" : "minimum", opt.repeat);
   std::printf(
       "reference: independent long-double Siddon on mu computed in double from HU, every K-th pixel "
       "(K = reference_stride in the CSV); errors over pixels with ref > %.0e * max(ref), RMS relative to "
