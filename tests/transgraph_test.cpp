@@ -74,22 +74,32 @@ double multilinear(double s, double t, double a, double b) {
          0.05 * s * t * a - 0.2 * s * a * b + 0.6 * s * t * a * b;
 }
 
-TEST(TransgraphInterpolation, ReproducesNodesAndMultilinearFunctions) {
-  const TransgraphTable tb = small_table(multilinear);
-  double U = 0;
-  // Nodes (inside every neighbour's box): the stored value.
-  ASSERT_TRUE(tb.interpolate(-1.5 + 0.7, 2.0 + 0.7, -1.5 + 0.7 + 0.0, 2.0 + 0.7 + 0.0, &U, nullptr));
-  EXPECT_NEAR(U, multilinear(-0.8, 2.7, 0, 0), 1e-6);
+// 2000 random lines (s, t, a, b) over the hand-made table's C0 cells and (a, b) ranges, the same
+// for every caller; f(s, t, a, b) says whether it checked the line. Returns how many it checked.
+template <class F>
+int for_random_small_table_rays(F f) {
   std::mt19937_64 rng(7);
   std::uniform_real_distribution<double> us(-1.5, -1.5 + 3 * 0.7), ut(2.0, 2.0 + 2 * 0.7), ua(-0.14, 0.14),
       ub(-0.09, 0.19);
   int checked = 0;
   for (int n = 0; n < 2000; ++n) {
     const double s = us(rng), t = ut(rng), a = ua(rng), b = ub(rng);
-    if (!tb.interpolate(s, t, s + a, t + b, &U, nullptr)) continue;
-    ++checked;
-    EXPECT_NEAR(U, multilinear(s, t, a, b), 2e-6 * (1 + std::abs(U))) << s << " " << t << " " << a << " " << b;
+    checked += f(s, t, a, b) ? 1 : 0;
   }
+  return checked;
+}
+
+TEST(TransgraphInterpolation, ReproducesNodesAndMultilinearFunctions) {
+  const TransgraphTable tb = small_table(multilinear);
+  double U = 0;
+  // Nodes (inside every neighbour's box): the stored value.
+  ASSERT_TRUE(tb.interpolate(-1.5 + 0.7, 2.0 + 0.7, -1.5 + 0.7 + 0.0, 2.0 + 0.7 + 0.0, &U, nullptr));
+  EXPECT_NEAR(U, multilinear(-0.8, 2.7, 0, 0), 1e-6);
+  const int checked = for_random_small_table_rays([&](double s, double t, double a, double b) {
+    if (!tb.interpolate(s, t, s + a, t + b, &U, nullptr)) return false;
+    EXPECT_NEAR(U, multilinear(s, t, a, b), 2e-6 * (1 + std::abs(U))) << s << " " << t << " " << a << " " << b;
+    return true;
+  });
   EXPECT_GT(checked, 1000);
 }
 
@@ -844,19 +854,16 @@ TEST(TransgraphValueTypes, MultilinearTableReproducesNodesToThePrecisionOfTheTyp
     EXPECT_GT(nodes, 100);
     // Between nodes: a convex combination of node errors, so within the largest node bound.
     const double worst = std::max(bound(lo), bound(hi));
-    std::mt19937_64 rng(7);
-    std::uniform_real_distribution<double> us(-1.5, -1.5 + 3 * 0.7), ut(2.0, 2.0 + 2 * 0.7), ua(-0.14, 0.14),
-        ub(-0.09, 0.19);
-    int checked = 0;
-    for (int n = 0; n < 2000; ++n) {
-      const double s = us(rng), t = ut(rng), a = ua(rng), b = ub(rng);
+    const int checked = for_random_small_table_rays([&](double s, double t, double a, double b) {
       double U, Uref;
-      if (!ref.interpolate(s, t, s + a, t + b, &Uref, nullptr)) continue;
-      ASSERT_TRUE(tb.interpolate(s, t, s + a, t + b, &U, nullptr));
+      if (!ref.interpolate(s, t, s + a, t + b, &Uref, nullptr)) return false;
+      const bool stored = tb.interpolate(s, t, s + a, t + b, &U, nullptr);
+      EXPECT_TRUE(stored);
+      if (!stored) return false;
       EXPECT_LE(std::abs(U - Uref), worst * (1 + 1e-9) + 1e-12);
       EXPECT_NEAR(U, multilinear(s, t, a, b), worst + 2e-6 * (1 + std::abs(U)));
-      ++checked;
-    }
+      return true;
+    });
     EXPECT_GT(checked, 1000);
   }
 }
