@@ -340,6 +340,34 @@ TEST(TransgraphEndToEnd, Deterministic) {
   EXPECT_EQ(a.channels, b.channels);
 }
 
+// Stiff case: rays parallel (or nearly) to C0 and C1 have no finite crossings; they are marked
+// invalid (U and every derivative 0, all finite), never interpolated. A side view of the fixture
+// (its C0/C1 planes are perpendicular to the z axis) with an odd number of rows puts the middle
+// row exactly in a plane z = 0; the other rows cross C0 and C1 far outside the stored region.
+TEST(TransgraphEndToEnd, RaysParallelToThePlanesAreInvalid) {
+  Fixture& f = Fixture::get();
+  const TransgraphRenderer tgr(f.tg);
+  Imager side = f.imager;
+  side.source_w_mm = Vec3(-1000, 0, 0);
+  side.center_w_mm = Vec3(500, 0, 0);
+  side.u_w = Vec3::UnitY();
+  side.v_w = Vec3::UnitZ();
+  side.cols = 16;
+  side.rows = 15;
+  side.du_mm = side.dv_mm = 4.0;
+  RenderRequest req;
+  req.derivatives = true;
+  const Image a = tgr.render_table(f.tg.tables[0], side, Pose{}, req);
+  const auto& valid = a.channel("valid");
+  for (size_t p = 0; p < valid.size(); ++p) {
+    for (const auto& ch : a.channels) ASSERT_TRUE(std::isfinite(ch[p]));
+    if (valid[p] == 0) {
+      for (const auto& ch : a.channels) EXPECT_EQ(ch[p], 0.0);
+    }
+  }
+  for (int c = 0; c < side.cols; ++c) EXPECT_EQ(valid[static_cast<size_t>(7 * side.cols + c)], 0.0) << c;
+}
+
 // render_into reuses the image's buffers and still writes every pixel of every channel: a pose
 // with invalid pixels (derivatives 0 there) rendered over an image of a valid pose equals a fresh
 // render, and so does the reverse; a different request remakes the channels.
