@@ -8,6 +8,7 @@ add_library(drrlab_reference
   golden.cpp
   siddon.cpp
   transgraph.cpp
+  transgraph_fast.cpp
 )
 add_library(drrlab::reference ALIAS drrlab_reference)
 target_link_libraries(drrlab_reference PUBLIC drrlab::core PRIVATE drrlab::warnings)

@@ -1,4 +1,5 @@
 #include "transgraph.h"
+#include "transgraph_fast.h"
 
 #include <fcntl.h>
 #include <sys/mman.h>
@@ -752,6 +753,7 @@ void index_offset_major(TransgraphTable& tb, const std::string& what) {
   om.NI = om.pi.back();
   if (om.NI * om.pj.back() != tb.value_count)
     fail(what, "offset-major index does not cover the table's " + std::to_string(tb.value_count) + " values" + why);
+  tgfast::build_index(om);
 }
 
 int64_t transgraph_value_index(const TransgraphTable& tb, int32_t i, int32_t j, int64_t kk, int64_t ll) {
@@ -980,12 +982,34 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   }
   const double inv_ds = 1.0 / tb.ds_mm, inv_dc = 1.0 / tb.dc_mm;
 
+  // render.precision "float32": U and valid by the AVX-512 float32 kernel (reference/transgraph_fast.h),
+  // which hands the pixels it cannot decide safely in float back to the float64 code below.
+  tgfast::Table fast_table;
+  const bool fast = float32_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
+  tgfast::Frame frame{};
+  // Tall tiles: a pixel row reads about one C0 row beyond the one before (the kernel prefetches it), so
+  // fewer tiles start cold.
+  constexpr int kFastRowGrain = 32;
+  if (fast) {
+    const Vec3 D0 = e0 - p0, X0 = x0 - xs;
+    for (int a = 0; a < 3; ++a) {
+      frame.D0[a] = D0[a], frame.Dv[a] = ev[a], frame.Du[a] = static_cast<float>(eu[a]);
+      frame.X0[a] = X0[a], frame.Xv[a] = xv[a], frame.Xu[a] = static_cast<float>(xu[a]);
+      frame.box_lo[a] = static_cast<float>(-1.0 - xs[a]);
+      frame.box_hi[a] = static_cast<float>(box_hi[a] - xs[a]);
+    }
+    frame.Cs = static_cast<float>((p0.x() - tb.s_lo_mm) * inv_ds);
+    frame.Ct = static_cast<float>((p0.y() - tb.t_lo_mm) * inv_ds);
+    frame.Ks = static_cast<float>(-p0.z() * inv_ds);
+    frame.Ka = static_cast<float>(tb.z_t_mm * inv_dc);
+    frame.Ck = static_cast<float>(-tb.om.k_min);
+    frame.Cl = static_cast<float>(-tb.om.l_min);
+  }
+
   // Templated on the value type and layout (with_table): no per-sample branch on them.
   with_table(tb, [&](const auto& values, auto layout_tag) {
     constexpr TransgraphLayout kLayout = decltype(layout_tag)::value;
-    for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {
-      for (int row = rows.begin(); row < rows.end(); ++row)
-        for (int col = cols.begin(); col < cols.end(); ++col) {
+    auto pixel = [&](int row, int col) {
           const size_t px = static_cast<size_t>(row) * W + col;
           const Vec3 p3 = e0 + col * eu + row * ev;
           const Vec3 d = p3 - p0;
@@ -1038,7 +1062,26 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
           if (!has_dU)
             for (size_t n = 0; n < P; ++n) dU_ch[n][px] = 0.0;
           valid_ch[px] = valid ? 1.0 : 0.0;
-        }
+    };
+    if (fast) {
+      for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {
+        constexpr int kChunk = 256;
+        int handed_back[kChunk];
+        for (int row = rows.begin(); row < rows.end(); ++row)
+          for (int c = cols.begin(); c < cols.end(); c += kChunk) {
+            const int c_end = std::min(c + kChunk, cols.end());
+            const size_t px = static_cast<size_t>(row) * W;
+            const int n = tgfast::render_row(fast_table, frame, row, c, c_end, U_ch ? U_ch + px : nullptr,
+                                             valid_ch + px, handed_back);
+            for (int q = 0; q < n; ++q) pixel(row, handed_back[q]);
+          }
+        return int64_t{0};
+      }, kFastRowGrain, 64);
+      return;
+    }
+    for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {
+      for (int row = rows.begin(); row < rows.end(); ++row)
+        for (int col = cols.begin(); col < cols.end(); ++col) pixel(row, col);
       return int64_t{0};
     });
   });
@@ -1772,7 +1815,9 @@ std::unique_ptr<Renderer> make_transgraph_renderer(const Scene& scene, const Vol
              std::string(want_L ? "render.channels \"L\"" : "attenuation.mu_air_per_mm != 0") +
                  " needs path lengths, but the Transgraph of imager \"" + tb.imager +
                  "\" was built without transgraph.path_length: true (rebuild it with it)");
-  return std::make_unique<OwningTransgraphRenderer>(std::move(tg));
+  auto renderer = std::make_unique<OwningTransgraphRenderer>(std::move(tg));
+  renderer->set_float32(scene.render.precision == "float32");
+  return renderer;
 }
 
 }  // namespace drrlab

@@ -213,6 +213,14 @@ struct TransgraphOffsetMajor {
   std::vector<int32_t> i0, ni, j0, nj;  // per k - k_min: first C0 column and count; per l - l_min: rows
   std::vector<int64_t> pi, pj;      // prefix sums of ni and nj
   int64_t NI = 0;                   // sum of ni
+  // The same index for the float32 kernel (reference/transgraph_fast.h), built with it: per k - k_min
+  // (l - l_min) the first column (row), count, max(count - 1, 0) and prefix sum (times NI for rows) as
+  // int32, padded by 16 zeros; and E[k][l] (pitch E_pitch, padded by 3 in k and l) = pj NI + nj pi -
+  // i0 - ni j0, the element of value (0, 0) of C0 image (k, l): value (i, j) at E + i + ni j.
+  // fast_ok false (arrays empty) when a value does not fit in int32.
+  bool fast_ok = false;
+  std::vector<int32_t> colA, colN, colM, colP, rowA, rowN, rowM, rowP, E;
+  int64_t E_pitch = 0;
   // Value (i, j, k, l), k and l absolute; the caller checks that it is stored.
   int64_t index(int64_t i, int64_t j, int64_t k, int64_t l) const {
     const size_t kk = static_cast<size_t>(k - k_min), ll = static_cast<size_t>(l - l_min);
@@ -340,6 +348,11 @@ class TransgraphRenderer : public Renderer {
   // Keeps a reference to `tg`, which must outlive the renderer.
   explicit TransgraphRenderer(const Transgraph& tg) : tg_(tg) {}
   std::string method() const override { return "transgraph"; }
+  // render.precision "float32": U and valid in float32 arithmetic by the AVX-512 kernel
+  // (reference/transgraph_fast.h; requests with L or derivatives, other layouts and CPUs without
+  // AVX-512 keep the float64 path). Default false (float64).
+  void set_float32(bool on) { float32_ = on; }
+  bool float32() const { return float32_; }
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
   // Renders with an explicit table (tests, benchmarks).
@@ -350,6 +363,7 @@ class TransgraphRenderer : public Renderer {
 
  private:
   const Transgraph& tg_;
+  bool float32_ = false;
 };
 
 }  // namespace drrlab

@@ -60,13 +60,16 @@ inline std::vector<std::string> render_channel_names(const RenderRequest& reques
   return names;
 }
 
-// The renderers' parallel loop: 8 x 64 pixel tiles over TBB. Each pixel is computed by the
-// renderer alone (no shared accumulator), so images do not depend on the tiling or the thread
-// count. body(rows, cols) renders one tile (tbb::blocked_range<int> each) and returns its voxel
-// steps (0 where not counted); the tile's pixels are then added to stats and the progress bar.
+// The renderers' parallel loop: tiles of (at most about) row_grain x col_grain pixels over TBB, 8 x 64
+// unless a renderer asks otherwise. Each pixel is computed by the renderer alone (no shared
+// accumulator), so images do not depend on the tiling or the thread count. body(rows, cols) renders
+// one tile (tbb::blocked_range<int> each) and returns its voxel steps (0 where not counted); the
+// tile's pixels are then added to stats and the progress bar.
 template <class Body>
-void for_each_tile(int rows, int cols, const RenderRequest& request, RenderStats* stats, const Body& body) {
-  tbb::parallel_for(tbb::blocked_range2d<int>(0, rows, 8, 0, cols, 64), [&](const tbb::blocked_range2d<int>& tile) {
+void for_each_tile(int rows, int cols, const RenderRequest& request, RenderStats* stats, const Body& body,
+                   int row_grain = 8, int col_grain = 64) {
+  tbb::parallel_for(tbb::blocked_range2d<int>(0, rows, row_grain, 0, cols, col_grain),
+                    [&](const tbb::blocked_range2d<int>& tile) {
     const int64_t steps = body(tile.rows(), tile.cols());
     const int64_t pixels = static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
     if (stats) {

@@ -183,6 +183,14 @@ void parse_render(const json& j, Scene& scene, const std::string& file) {
     r.step_voxels = number(*s, file, "render.step_voxels");
     if (!(r.step_voxels > 0)) f.error_at("step_voxels", "must be > 0");
   }
+  if (const json* p = f.optional("precision")) {
+    r.precision = string(*p, file, "render.precision");
+    if (r.precision != "float64" && r.precision != "float32")
+      f.error_at("precision", "must be \"float64\" or \"float32\", got \"" + r.precision + "\"");
+    if (r.precision == "float32" && r.method != "transgraph")
+      f.error_at("precision", "\"float32\" is implemented for method \"transgraph\" only (method \"" + r.method +
+                                  "\" computes in float64)");
+  }
   if (const json* t = f.optional("transgraph")) r.transgraph = resolve(scene.file, string(*t, file, "render.transgraph"));
   if (const json* fl = f.optional("fluence")) {
     Fields ff(*fl, "render.fluence", file);

@@ -52,6 +52,9 @@ struct RenderSpec {
   bool derivatives = false;
   std::vector<std::string> channels{"U"};
   double step_voxels = 0.5;
+  // render.precision (addition): "float64" (default) or "float32", the per-pixel arithmetic of the
+  // Transgraph lookup (the only method with a float32 path; reference/transgraph_fast.h).
+  std::string precision = "float64";
   std::filesystem::path transgraph;
   double fluence_f0 = 1.0;
   double fluence_r0_mm = 1000.0;

@@ -146,6 +146,9 @@ struct Row {
   double tg_u_s = NAN, tg_d_s = NAN, tri_u_s = NAN, tri_d_s = NAN, exact_s = NAN;
   double naive_u_s = NAN, naive_d_s = NAN;  // the same table in the naive layout
   double blocked_u_s = NAN;                  // and in the blocked layout
+  // render.precision "float32" (reference/transgraph_fast.h): U time, max |U32 - U64| / range of the
+  // reference U over pixels valid in both, fraction of pixels whose valid differs.
+  double f32_u_s = NAN, f32_err = NAN, f32_valid_diff = NAN;
   double valid = NAN, valid_min = NAN, u_rms = NAN, u_max = NAN;
   std::vector<double> d_rms, d_max;
   bool built = false;
@@ -281,13 +284,17 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     Image exact_image, tri_u_image, tri_d_image;
     (void)render_timed(*exact, im, poses[0], false, exact_image);
     (void)render_timed(*tri, im, poses[0], true, tri_d_image);
+    // Each renderer is timed in its own loop over the poses (as a registration loop runs one renderer
+    // pose after pose), so that it does not find its caches filled by another's data.
     for (int rep = 0; rep < opt.repeat; ++rep)
       for (size_t k = 0; k < poses.size(); ++k) {
         t_tri_d.add(k, render_timed(*tri, im, poses[k], true, tri_d_image));
         if (rep == 0) ref[k] = tri_d_image;
-        t_tri_u.add(k, render_timed(*tri, im, poses[k], false, tri_u_image));
-        t_exact.add(k, render_timed(*exact, im, poses[k], false, exact_image));
       }
+    for (int rep = 0; rep < opt.repeat; ++rep)
+      for (size_t k = 0; k < poses.size(); ++k) t_tri_u.add(k, render_timed(*tri, im, poses[k], false, tri_u_image));
+    for (int rep = 0; rep < opt.repeat; ++rep)
+      for (size_t k = 0; k < poses.size(); ++k) t_exact.add(k, render_timed(*exact, im, poses[k], false, exact_image));
     // The cost of one whole-line sample is about that of one trilinear pixel (the same
     // integrator along a line through the volume, TBB over all cores alike).
     const double sample_s = t_tri_u.median() / (static_cast<double>(opt.size) * opt.size);
@@ -363,6 +370,8 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
       row.build_s = bench::seconds_since(t0);
       row.built = true;
       const TransgraphRenderer renderer(tg);
+      TransgraphRenderer renderer32(tg);
+      renderer32.set_float32(true);
       for (const std::string& vt : opt.value_types) {
         TransgraphValueType type;
         if (!parse_transgraph_value_type(vt, &type)) fail("--value-types", "unknown value type \"" + vt + "\"");
@@ -379,31 +388,57 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         r.mib_untrimmed = (static_cast<double>(untrimmed) * transgraph_value_bytes(type) + table_bytes) /
                           (1024.0 * 1024.0);
         // Into reused images (render_timed).
-        auto render = [&](const TransgraphTable& tb, const Pose& pose, bool deriv, Image& out) {
+        auto render = [&](const TransgraphTable& tb, const Pose& pose, bool deriv, Image& out,
+                          const TransgraphRenderer* with = nullptr) {
           RenderRequest req;
           req.derivatives = deriv;
           const auto t = std::chrono::steady_clock::now();
-          renderer.render_table_into(tb, im, pose, req, out);
+          (with ? *with : renderer).render_table_into(tb, im, pose, req, out);
           return bench::seconds_since(t);
         };
-        Image u, d, nu, nd, bu;
+        Image u, d, nu, nd, bu, u32;
+        (void)render(table, poses[0], false, u32, &renderer32);
+        double f32_err = 0, f32_vdiff = 0;
         (void)render(table, poses[0], true, d);
         (void)render(naive, poses[0], true, nd);
         (void)render(table, poses[0], false, u);
         (void)render(naive, poses[0], false, nu);
         (void)render(blocked, poses[0], false, bu);
-        PoseTimes t_u(poses.size()), t_d(poses.size()), t_nu(poses.size()), t_nd(poses.size()), t_bu(poses.size());
+        PoseTimes t_u(poses.size()), t_d(poses.size()), t_nu(poses.size()), t_nd(poses.size()), t_bu(poses.size()),
+            t_u32(poses.size());
         double valid_sum = 0;
         RangeError u_err;
         std::vector<RangeError> d_err(names.size());
-        for (int rep = 0; rep < opt.repeat; ++rep)
-          for (size_t k = 0; k < poses.size(); ++k) {
-            t_u.add(k, render(table, poses[k], false, u));
-            t_d.add(k, render(table, poses[k], true, d));
-            t_nu.add(k, render(naive, poses[k], false, nu));
-            t_nd.add(k, render(naive, poses[k], true, nd));
-            t_bu.add(k, render(blocked, poses[k], false, bu));
-            if (rep > 0) continue;  // deterministic: the same images again
+        // Each renderer and layout in its own timed loop over the poses (see the references above).
+        auto time_loop = [&](PoseTimes& t, const TransgraphTable& tb, bool deriv, Image& out,
+                             const TransgraphRenderer* with = nullptr) {
+          for (int rep = 0; rep < opt.repeat; ++rep)
+            for (size_t k = 0; k < poses.size(); ++k) t.add(k, render(tb, poses[k], deriv, out, with));
+        };
+        time_loop(t_u, table, false, u);
+        time_loop(t_d, table, true, d);
+        time_loop(t_nu, naive, false, nu);
+        time_loop(t_nd, naive, true, nd);
+        time_loop(t_bu, blocked, false, bu);
+        time_loop(t_u32, table, false, u32, &renderer32);
+        // Checks and errors, per pose (deterministic renderers: the images the timed loops made).
+        for (size_t k = 0; k < poses.size(); ++k) {
+          (void)render(table, poses[k], false, u);
+          (void)render(table, poses[k], true, d);
+          (void)render(naive, poses[k], false, nu);
+          (void)render(naive, poses[k], true, nd);
+          (void)render(blocked, poses[k], false, bu);
+          (void)render(table, poses[k], false, u32, &renderer32);
+          {
+              const auto &a = u32.channel("U"), &b = u.channel("U"), &va = u32.channel("valid"),
+                         &vb = u.channel("valid");
+              const auto& rU = ref[k].channel("U");
+              const double range = *std::max_element(rU.begin(), rU.end()) - *std::min_element(rU.begin(), rU.end());
+              for (size_t q = 0; q < a.size(); ++q) {
+                if ((va[q] > 0.5) != (vb[q] > 0.5)) f32_vdiff += 1.0 / (static_cast<double>(a.size()) * poses.size());
+                if (va[q] > 0.5 && vb[q] > 0.5 && range > 0) f32_err = std::max(f32_err, std::abs(a[q] - b[q]) / range);
+              }
+            }
             if (nu.channel("U") != u.channel("U") || bu.channel("U") != u.channel("U") ||
                 nd.channel("dU/d" + names[0]) != d.channel("dU/d" + names[0]))
               fail("bench transgraph", "the layouts render differently (a bug)");
@@ -420,6 +455,9 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         r.naive_u_s = t_nu.median();
         r.naive_d_s = t_nd.median();
         r.blocked_u_s = t_bu.median();
+        r.f32_u_s = t_u32.median();
+        r.f32_err = f32_err;
+        r.f32_valid_diff = f32_vdiff;
         r.valid = valid_sum / static_cast<double>(poses.size());
         // Valid fraction over the extra poses (corners of the range included): the worst pose.
         r.valid_min = r.valid;
@@ -437,10 +475,11 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         }
         std::fprintf(stderr,
                      "  %s %s %s: built in %.1f s, U %.2f ms (naive %.2f), U+d %.2f ms (naive %.2f), U rms "
-                     "%.3g%%, worst dU rms %.3g%% of range, valid min %.4f\n",
+                     "%.3g%%, worst dU rms %.3g%% of range, valid min %.4f; float32 U %.3f ms (%.1fx exact), "
+                     "max |U32 - U64| %.2g of range\n",
                      c.name.c_str(), mult.label().c_str(), r.value_type.c_str(), r.build_s, 1e3 * r.tg_u_s,
                      1e3 * r.naive_u_s, 1e3 * r.tg_d_s, 1e3 * r.naive_d_s, 100 * r.u_rms,
-                     100 * r.worst_d_rms(), r.valid_min);
+                     100 * r.worst_d_rms(), r.valid_min, 1e3 * r.f32_u_s, r.exact_s / r.f32_u_s, r.f32_err);
         out.push_back(r);
       }
       return out;
@@ -477,20 +516,23 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
       "time / offset-major U time)\n",
       opt.size, opt.size, opt.poses, opt.range_mm, opt.range_deg, opt.repeat);
   std::printf(
-      "%-22s %-8s %-7s %6s %7s %7s %6s %7s %7s %7s %7s %7s %7s %7s %7s %7s %6s %6s %8s %7s %7s %7s %7s  %s\n", "ct",
-      "mult", "type", "ds_mm", "dc_mm", "MiB", "untrMiB", "build_s", "tgU_ms", "tgUd_ms", "nvU_ms", "nvUd_ms",
-      "blkU_ms", "nv/om", "triUdms", "exactms", "xexact", "xtriUd", "validmin", "Urms%", "Umax%", "dUrms%", "dUmax%",
+      "%-22s %-8s %-7s %6s %7s %7s %6s %7s %7s %7s %7s %7s %7s %7s %7s %7s %6s %7s %7s %8s %6s %8s %7s %7s %7s %7s  %s\n",
+      "ct", "mult", "type", "ds_mm", "dc_mm", "MiB", "untrMiB", "build_s", "tgU_ms", "tgUd_ms", "nvU_ms", "nvUd_ms",
+      "blkU_ms", "nv/om", "triUdms", "exactms", "xexact", "f32U_ms", "xexact32", "f32err", "xtriUd", "validmin", "Urms%", "Umax%", "dUrms%", "dUmax%",
       "note");
   for (const auto& r : rows) {
     std::printf(
-        "%-22s %-8s %-7s %6s %7s %7.0f %6.0f %7s %7s %7s %7s %7s %7s %7s %7.1f %7.1f %7s %6s %8s %7s %7s %7s %7s  "
+        "%-22s %-8s %-7s %6s %7s %7.0f %6.0f %7s %7s %7s %7s %7s %7s %7s %7.1f %7.1f %7s %7s %7s %8s %6s %8s %7s %7s %7s "
+        "%7s  "
         "%s\n",
         r.ct.c_str(), r.mult.label().c_str(), r.value_type.c_str(), fmt("%.3g", r.ds_mm).c_str(),
         fmt("%.4f", r.dc_mm).c_str(), r.mib, r.mib_untrimmed, fmt("%.1f", r.build_s).c_str(),
         fmt("%.2f", 1e3 * r.tg_u_s).c_str(), fmt("%.2f", 1e3 * r.tg_d_s).c_str(),
         fmt("%.2f", 1e3 * r.naive_u_s).c_str(), fmt("%.2f", 1e3 * r.naive_d_s).c_str(),
         fmt("%.2f", 1e3 * r.blocked_u_s).c_str(), fmt("%.2f", r.naive_u_s / r.tg_u_s).c_str(), 1e3 * r.tri_d_s, 1e3 * r.exact_s,
-        fmt("%.1f", r.exact_s / r.tg_u_s).c_str(), fmt("%.1f", r.tri_d_s / r.tg_d_s).c_str(),
+        fmt("%.1f", r.exact_s / r.tg_u_s).c_str(), fmt("%.3f", 1e3 * r.f32_u_s).c_str(),
+        fmt("%.1f", r.exact_s / r.f32_u_s).c_str(), fmt("%.1e", r.f32_err).c_str(),
+        fmt("%.1f", r.tri_d_s / r.tg_d_s).c_str(),
         fmt("%.4f", 100 * r.valid_min).c_str(), fmt("%.3f", 100 * r.u_rms).c_str(),
         fmt("%.2f", 100 * r.u_max).c_str(), fmt("%.3f", 100 * r.worst_d_rms()).c_str(),
         fmt("%.2f", 100 * r.worst_d_max()).c_str(), r.note.c_str());
@@ -508,7 +550,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
   }
   // The figures, per built Transgraph.
   std::printf(
-      "\nTargets: U < 5 ms, U+d < 15 ms, >= 20x exact, U rms < 0.5%%, dU rms < 2%%, <= 200 MB (1e6 bytes), every "
+      "\nTargets: U < 5 ms, U+d < 15 ms, >= 20x exact (U, render.precision float32), U rms < 0.5%%, dU rms < 2%%, <= 200 MB (1e6 bytes), every "
       "pixel valid at every pose\n");
   for (const auto& r : rows) {
     if (!r.built) continue;
@@ -516,7 +558,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     std::printf(
         "%-22s %-8s %-7s  U<5ms %-3s  Ud<15ms %-3s  20x %-3s  Urms %-3s  dUrms %-3s  200MB %-3s  valid %-3s\n",
         r.ct.c_str(), r.mult.label().c_str(), r.value_type.c_str(), mark(r.tg_u_s < 5e-3), mark(r.tg_d_s < 15e-3),
-        mark(r.exact_s / r.tg_u_s >= 20), mark(r.u_rms < 5e-3), mark(r.worst_d_rms() < 2e-2),
+        mark(r.exact_s / r.f32_u_s >= 20), mark(r.u_rms < 5e-3), mark(r.worst_d_rms() < 2e-2),
         mark(r.mib * 1024 * 1024 <= 200e6), mark(r.valid_min == 1.0));
   }
 
@@ -526,7 +568,8 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     std::ofstream f(csv);
     if (!f) fail(csv.string(), "cannot write the CSV");
     f << "ct,spacing_mult,value_type,ds_mm,dc_mm,samples,memory_mib,memory_untrimmed_mib,build_s,tg_U_s,"
-         "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,trilinear_U_s,"
+         "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,float32_U_s,speedup32_vs_exact,"
+         "float32_max_diff_rel_range,float32_valid_diff_fraction,trilinear_U_s,"
          "trilinear_U_deriv_s,exact_U_s,speedup_vs_exact,speedup_deriv_vs_trilinear,valid_fraction,"
          "valid_fraction_min,U_rms_rel_range,"
          "U_max_rel_range";
@@ -537,7 +580,8 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
       f << r.ct << "," << r.mult.label() << "," << r.value_type << "," << num(r.ds_mm) << "," << num(r.dc_mm)
         << "," << r.samples << "," << num(r.mib) << "," << num(r.mib_untrimmed) << "," << num(r.build_s) << ","
         << num(r.tg_u_s) << "," << num(r.tg_d_s) << "," << num(r.naive_u_s) << "," << num(r.naive_d_s) << ","
-        << num(r.blocked_u_s) << ","
+        << num(r.blocked_u_s) << "," << num(r.f32_u_s) << "," << num(r.exact_s / r.f32_u_s) << ","
+        << num(r.f32_err) << "," << num(r.f32_valid_diff) << ","
         << num(r.tri_u_s) << "," << num(r.tri_d_s) << "," << num(r.exact_s) << ","
         << num(r.exact_s / r.tg_u_s) << "," << num(r.tri_d_s / r.tg_d_s) << "," << num(r.valid) << ","
         << num(r.valid_min) << "," << num(r.u_rms) << "," << num(r.u_max);

@@ -1,0 +1,552 @@
+// drrlab: the Transgraph's float32 AVX-512 lookup (reference/transgraph_fast.h).
+#include "reference/transgraph_fast.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <atomic>
+#include <cstdio>
+
+#include "reference/transgraph.h"
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define DRRLAB_TGFAST_AVX512 1
+#include <immintrin.h>
+#else
+#define DRRLAB_TGFAST_AVX512 0
+#endif
+
+namespace drrlab::tgfast {
+
+void build_index(TransgraphOffsetMajor& om) {
+  constexpr int64_t kMax = std::numeric_limits<int32_t>::max() - 64;
+  const size_t nK = om.ni.size(), nL = om.nj.size();
+  om.fast_ok = false;
+  for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E}) v->clear();
+  om.E_pitch = 0;
+  if (nK < 2 || nL < 2 || om.i0.size() != nK || om.j0.size() != nL || om.pi.size() < nK || om.pj.size() < nL) return;
+  auto fill = [](std::vector<int32_t>& v, size_t n, auto&& f) {
+    v.assign(n + 16, 0);
+    for (size_t q = 0; q < n; ++q) {
+      const int64_t x = f(q);
+      if (x < 0 || x > kMax) return false;
+      v[q] = static_cast<int32_t>(x);
+    }
+    return true;
+  };
+  bool ok = fill(om.colA, nK, [&](size_t q) { return int64_t{om.i0[q]}; }) &&
+            fill(om.colN, nK, [&](size_t q) { return int64_t{om.ni[q]}; }) &&
+            fill(om.colM, nK, [&](size_t q) { return std::max<int64_t>(om.ni[q] - 1, 0); }) &&
+            fill(om.colP, nK, [&](size_t q) { return om.pi[q]; }) &&
+            fill(om.rowA, nL, [&](size_t q) { return int64_t{om.j0[q]}; }) &&
+            fill(om.rowN, nL, [&](size_t q) { return int64_t{om.nj[q]}; }) &&
+            fill(om.rowM, nL, [&](size_t q) { return std::max<int64_t>(om.nj[q] - 1, 0); }) &&
+            fill(om.rowP, nL, [&](size_t q) { return om.pj[q] * om.NI; });
+  if (ok) {
+    om.E_pitch = static_cast<int64_t>(nL) + 3;
+    om.E.assign((nK + 3) * static_cast<size_t>(om.E_pitch), 0);
+    for (size_t k = 0; k < nK && ok; ++k)
+      for (size_t l = 0; l < nL; ++l) {
+        const int64_t E = int64_t{om.rowP[l]} + int64_t{om.rowN[l]} * om.colP[k] - om.colA[k] -
+                          int64_t{om.colN[k]} * om.rowA[l];
+        if (E < -kMax || E > kMax) {
+          ok = false;
+          break;
+        }
+        om.E[k * static_cast<size_t>(om.E_pitch) + l] = static_cast<int32_t>(E);
+      }
+  }
+  if (!ok) {
+    for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E}) v->clear();
+    om.E_pitch = 0;
+    return;
+  }
+  om.fast_ok = true;
+}
+
+bool make_table(const TransgraphTable& tb, Table* out) {
+  if (tb.layout != TransgraphLayout::kOffsetMajor || tb.partial || !tb.om.fast_ok) return false;
+  constexpr int64_t kMax = std::numeric_limits<int32_t>::max() - 64;
+  // ns < 32000: the 16-bit kernels permute by column in 16-bit words.
+  if (tb.value_count > kMax || tb.ns < 2 || tb.nt < 2 || tb.ns >= 32000) return false;
+  const TransgraphOffsetMajor& om = tb.om;
+  Table t;
+  t.count = tb.value_count;
+  t.ns = tb.ns, t.nt = tb.nt;
+  t.nK = static_cast<int32_t>(om.ni.size()), t.nL = static_cast<int32_t>(om.nj.size());
+  switch (tb.value_type) {
+    case TransgraphValueType::kFloat32: t.type = 0, t.v32 = tb.values; break;
+    case TransgraphValueType::kFloat16: t.type = 1, t.v16 = tb.values16; break;
+    case TransgraphValueType::kQuantised16:
+      t.type = 2, t.v16 = tb.values16;
+      t.q_scale = static_cast<float>(tb.value_scale), t.q_offset = static_cast<float>(tb.value_offset);
+      break;
+  }
+  if ((t.type == 0 && !t.v32) || (t.type != 0 && !t.v16)) return false;
+  t.colA = om.colA.data(), t.colN = om.colN.data(), t.colM = om.colM.data(), t.colP = om.colP.data();
+  t.rowA = om.rowA.data(), t.rowN = om.rowN.data(), t.rowM = om.rowM.data(), t.rowP = om.rowP.data();
+  t.E = om.E.data(), t.E_pitch = om.E_pitch;
+  *out = t;
+  return true;
+}
+
+#if DRRLAB_TGFAST_AVX512
+
+bool available() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("f16c");
+}
+
+// GCC 12's avx512fintrin.h trips -W(maybe-)uninitialized in _mm512_undefined_* helpers.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+
+#define DRRLAB_TGFAST_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,f16c")))
+
+namespace {
+
+// Lane `lane` of v (a permute, not a store and reload: a wide store does not forward to narrow loads).
+DRRLAB_TGFAST_TARGET inline int32_t lane_of(__m512i v, int lane) {
+  return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(_mm512_set1_epi32(lane), v)));
+}
+
+// The lane of v that the broadcast index `lane` names.
+DRRLAB_TGFAST_TARGET inline int32_t lane_of_v(__m512i v, __m512i lane) {
+  return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(lane, v)));
+}
+
+// The 16 entries of `table` at k (per lane) and k + 1: a window permute when the lanes' k span
+// at most 15 entries, gathers otherwise.
+struct PairLookup {
+  bool window;
+  __m512i rel0, rel1;  // window: k - w and k + 1 - w
+  __m512i k0, k1;      // gathers: k and k + 1
+  __mmask16 m;
+  int32_t w;
+};
+
+// Along a row the crossings are monotone in the column (each is a ratio of affine functions of it), so
+// the lanes' extremes are (up to rounding) at the first and last lane of m; the window is used only if
+// every lane of m then falls inside it (checked).
+DRRLAB_TGFAST_TARGET inline PairLookup pair_lookup(__m512i k, __mmask16 m) {
+  PairLookup p;
+  p.m = m;
+  const int32_t a = lane_of(k, __builtin_ctz(m)), b = lane_of(k, 31 - __builtin_clz(m));
+  const int32_t kmin = std::min(a, b);
+  p.w = kmin;
+  p.rel0 = _mm512_sub_epi32(k, _mm512_set1_epi32(kmin));
+  p.rel1 = _mm512_add_epi32(p.rel0, _mm512_set1_epi32(1));
+  p.window = std::max(a, b) - kmin <= 14 &&
+             _mm512_mask_cmpgt_epu32_mask(m, p.rel0, _mm512_set1_epi32(14)) == 0;  // unsigned: rel0 < 0 fails too
+  p.k0 = k;
+  p.k1 = _mm512_add_epi32(k, _mm512_set1_epi32(1));
+  return p;
+}
+
+DRRLAB_TGFAST_TARGET inline void lookup(const PairLookup& p, const int32_t* table, __m512i* at0, __m512i* at1) {
+  if (p.window) {
+    const __m512i win = _mm512_loadu_si512(table + p.w);
+    *at0 = _mm512_permutexvar_epi32(p.rel0, win);
+    *at1 = _mm512_permutexvar_epi32(p.rel1, win);
+  } else {
+    *at0 = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), p.m, p.k0, table, 4);
+    *at1 = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), p.m, p.k1, table, 4);
+  }
+}
+
+
+// 32 16-bit values from element e of a 16-bit table (the elements outside the table read as 0).
+DRRLAB_TGFAST_TARGET inline __m512i load32(const Table& tb, int64_t e) {
+  if (e >= 0 && e + 32 <= tb.count) return _mm512_loadu_si512(tb.v16 + e);
+  const int64_t lo = std::max<int64_t>(0, -e), hi = std::min<int64_t>(32, tb.count - e);
+  if (hi <= lo) return _mm512_setzero_si512();
+  const uint64_t bits = ((hi == 32 ? ~uint64_t{0} : (uint64_t{1} << hi) - 1) & ~((uint64_t{1} << lo) - 1));
+  return _mm512_maskz_loadu_epi16(static_cast<__mmask32>(bits), tb.v16 + e);
+}
+
+DRRLAB_TGFAST_TARGET inline void decode16(const Table& tb, __m512i w, __m512* lo, __m512* hi) {
+  const __m256i a = _mm512_castsi512_si256(w), b = _mm512_extracti64x4_epi64(w, 1);
+  if (tb.type == 1) {
+    *lo = _mm512_cvtph_ps(a);
+    *hi = _mm512_cvtph_ps(b);
+  } else {
+    const __m512 scale = _mm512_set1_ps(tb.q_scale), offset = _mm512_set1_ps(tb.q_offset);
+    *lo = _mm512_fmadd_ps(scale, _mm512_cvtepi32_ps(_mm512_cvtepu16_epi32(a)), offset);
+    *hi = _mm512_fmadd_ps(scale, _mm512_cvtepi32_ps(_mm512_cvtepu16_epi32(b)), offset);
+  }
+}
+
+// 16-bit tables: the sixteen values of the lanes ok, as w[b][0] = words (i, j) (low half) and
+// (i + 1, j) (high half) of (a, b) image b = dk + 2 dl, w[b][1] the same for row j + 1; value (i, j) of
+// image b is at element rb[b] + i, row j + 1 at rb[b] + cn[dk] + i. Lanes with the same (k, l, j) whose
+// i lie within 15 of the first one's form a group that reads one window of 32 values per image and row
+// (eight loads and eight word permutes; neighbouring pixels usually share (k, l, j), about two groups
+// per 16 pixels). iw2: the words i (low half) and i + 1 (high half) of the lanes.
+DRRLAB_TGFAST_TARGET inline void load_cells16(const Table& tb, __mmask16 ok, const __m512i* rb, const __m512i* cn,
+                                              __m512i i, __m512i k, __m512i l, __m512i j, __m512i iw2,
+                                              __m512i w[4][2]) {
+  for (int b = 0; b < 4; ++b) w[b][0] = w[b][1] = _mm512_setzero_si512();
+  for (__mmask16 rem = ok; rem;) {
+    const __m512i lane = _mm512_set1_epi32(__builtin_ctz(rem));
+    __mmask16 g = _mm512_mask_cmpeq_epi32_mask(rem, k, _mm512_permutexvar_epi32(lane, k));
+    g = _mm512_mask_cmpeq_epi32_mask(g, l, _mm512_permutexvar_epi32(lane, l));
+    g = _mm512_mask_cmpeq_epi32_mask(g, j, _mm512_permutexvar_epi32(lane, j));
+    const int32_t start = _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(lane, i))) - 15;
+    const __m512i perm = _mm512_sub_epi16(iw2, _mm512_set1_epi16(static_cast<int16_t>(start)));
+    g = _mm256_mask_cmple_epu16_mask(g, _mm512_castsi512_si256(perm), _mm256_set1_epi16(30));
+    const __mmask32 g32 = static_cast<__mmask32>(g) | (static_cast<__mmask32>(g) << 16);
+    for (int b = 0; b < 4; ++b) {
+      const int64_t e0 = int64_t{lane_of_v(rb[b], lane)} + start, stride = lane_of_v(cn[b & 1], lane);
+      w[b][0] = _mm512_mask_mov_epi16(w[b][0], g32, _mm512_permutexvar_epi16(perm, load32(tb, e0)));
+      w[b][1] = _mm512_mask_mov_epi16(w[b][1], g32, _mm512_permutexvar_epi16(perm, load32(tb, e0 + stride)));
+      // The next pixel row reads about one C0 row further: fetch row j + 2 of this window now (a
+      // prefetch does not fault, wherever it points).
+      const char* next = reinterpret_cast<const char*>(tb.v16 + e0 + 2 * stride);
+      _mm_prefetch(next, _MM_HINT_T0);
+      _mm_prefetch(next + 62, _MM_HINT_T0);
+    }
+    rem = static_cast<__mmask16>(rem & ~g);
+  }
+}
+
+
+// 16-bit tables, the usual case: the lanes m (crossings monotone along the row) span at most two
+// offsets k, two offsets l and three C0 rows j (k in [k0, k0 + sk], l in [l0, l0 + sl], j in [j0, j0 + sj];
+// sk, sl <= 1, sj <= 2) and at most 31 columns i, and every column and row they can read is stored. Then
+// one window of 32 values per (a, b) image (k0 .. k0 + 2) x (l0 .. l0 + 1 + sl) and row (j0 .. j0 + 1 + sj)
+// serves all lanes (18 to 36 loads and word permutes, and blends by the lanes' k - k0, l - l0, j - j0),
+// with no per-lane index data. The k extent is fixed (a window that sk = 0 does not need is loaded and
+// not used) and the (sj, sl) shape is a template argument of fetch_block16: no data-dependent branch
+// inside a block.
+struct BlockPlan {
+  __m512i perm;        // words i - i0 (low half) and i + 1 - i0 (high half)
+  int64_t e[3][3];     // element of value (i0, j0) of image (k0 + a, l0 + b)
+  int64_t stride[3];   // row stride of the images of offset k0 + a
+  __mmask32 mk, ml, mj1, mj2;  // lanes (both word halves) at k0 + 1, l0 + 1, j0 + 1 or more, j0 + 2
+  int shape;           // sj + 3 sl
+};
+
+// The plan of a block; false when the block is not such a case.
+DRRLAB_TGFAST_TARGET inline bool plan_block16(const Table& tb, __mmask16 m, __m512i i, __m512i j, __m512i k,
+                                              __m512i l, __m512i iw2, BlockPlan* p) {
+  const int f = __builtin_ctz(m), L = 31 - __builtin_clz(m);
+  // Lanes f and L of i, j (q0) and of k, l (q1): i_f, i_L, j_f, j_L and k_f, k_L, l_f, l_L.
+  const __m512i sel = _mm512_setr_epi32(f, L, 16 + f, 16 + L, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
+  const __m128i q0 = _mm512_castsi512_si128(_mm512_permutex2var_epi32(i, sel, j));
+  const __m128i q1 = _mm512_castsi512_si128(_mm512_permutex2var_epi32(k, sel, l));
+  const int32_t i_f = _mm_cvtsi128_si32(q0), i_L = _mm_extract_epi32(q0, 1);
+  const int32_t j_f = _mm_extract_epi32(q0, 2), j_L = _mm_extract_epi32(q0, 3);
+  const int32_t k_f = _mm_cvtsi128_si32(q1), k_L = _mm_extract_epi32(q1, 1);
+  const int32_t l_f = _mm_extract_epi32(q1, 2), l_L = _mm_extract_epi32(q1, 3);
+  const int32_t i0 = std::min(i_f, i_L), i1 = std::max(i_f, i_L);
+  const int32_t k0 = std::min(k_f, k_L), j0 = std::min(j_f, j_L), l0 = std::min(l_f, l_L);
+  const int32_t sk = std::max(k_f, k_L) - k0, sj = std::max(j_f, j_L) - j0, sl = std::max(l_f, l_L) - l0;
+  bool bad = (sk > 1) | (sj > 2) | (sl > 1) | (i1 - i0 > 30);
+  // Every lane inside (monotone up to rounding: checked).
+  const __mmask16 out =
+      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(i, _mm512_set1_epi32(i0)), _mm512_set1_epi32(30)) |
+      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(k, _mm512_set1_epi32(k0)), _mm512_set1_epi32(1)) |
+      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(l, _mm512_set1_epi32(l0)), _mm512_set1_epi32(sl)) |
+      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(j, _mm512_set1_epi32(j0)), _mm512_set1_epi32(sj));
+  bad |= out != 0;
+  // Stored: columns i0 .. i1 + 1 of offsets k0 .. k0 + 1 + sk, rows j0 .. j0 + 1 + sj of l0 .. l0 + 1 + sl
+  // (the arrays are padded: k0 + 2 may be one past the last offset when not needed).
+  for (int a = 0; a < 3; ++a) {
+    const int32_t kk = k0 + a, A = tb.colA[kk], N = tb.colN[kk];
+    bad |= (a < 2 + sk) & ((i0 < A) | (i1 + 1 >= A + N));
+    p->stride[a] = N;
+  }
+  for (int b = 0; b < 3; ++b) {
+    const int32_t ll = l0 + b, A = tb.rowA[ll];
+    bad |= (b < 2 + sl) & ((j0 < A) | (j0 + 1 + sj >= A + tb.rowN[ll]));
+  }
+  if (bad) return false;
+  // e = E[k][l] + i0 + colN[k] j0 (Table::E).
+  for (int a = 0; a < 3; ++a) {
+    const int32_t* E = tb.E + static_cast<size_t>(k0 + a) * tb.E_pitch + l0;
+    const int64_t add = int64_t{i0} + p->stride[a] * j0;
+    for (int b = 0; b < 3; ++b) p->e[a][b] = E[b] + add;
+  }
+  p->perm = _mm512_sub_epi16(iw2, _mm512_set1_epi16(static_cast<int16_t>(i0)));
+  auto words = [](__mmask16 q) { return static_cast<__mmask32>(q) | (static_cast<__mmask32>(q) << 16); };
+  p->mk = words(_mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0)));
+  p->ml = words(_mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0)));
+  p->mj1 = words(_mm512_mask_cmpneq_epi32_mask(m, j, _mm512_set1_epi32(j0)));
+  p->mj2 = words(_mm512_mask_cmpeq_epi32_mask(m, j, _mm512_set1_epi32(j0 + 2)));
+  p->shape = sj + 3 * sl;
+  return true;
+}
+
+// The words of a planned block of shape (SJ, SL) (as load_cells16 fills them).
+template <int SJ, int SL>
+DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
+  constexpr int NL = 2 + SL, NR = 2 + SJ;
+  __m512i W[3][NL][NR];
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < NL; ++b) {
+      for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, load32(tb, p.e[a][b] + r * p.stride[a]));
+      // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
+      const char* next = reinterpret_cast<const char*>(tb.v16 + p.e[a][b] + NR * p.stride[a]);
+      _mm_prefetch(next, _MM_HINT_T0);
+      _mm_prefetch(next + 62, _MM_HINT_T0);
+    }
+  for (int dk = 0; dk < 2; ++dk)
+    for (int dl = 0; dl < 2; ++dl)
+      for (int r = 0; r < 2; ++r) {
+        // The lane's window: W[dk + (k - k0)][dl + (l - l0)][r + (j - j0)].
+        __m512i y[2];
+        for (int a = 0; a < 2; ++a) {
+          __m512i x[2];
+          for (int b = 0; b <= SL; ++b) {
+            x[b] = W[dk + a][dl + b][r];
+            if constexpr (SJ >= 1) x[b] = _mm512_mask_mov_epi16(x[b], p.mj1, W[dk + a][dl + b][r + 1]);
+            if constexpr (SJ == 2) x[b] = _mm512_mask_mov_epi16(x[b], p.mj2, W[dk + a][dl + b][r + 2]);
+          }
+          if constexpr (SL) y[a] = _mm512_mask_mov_epi16(x[0], p.ml, x[1]);
+          else y[a] = x[0];
+        }
+        w[dk + 2 * dl][r] = _mm512_mask_mov_epi16(y[0], p.mk, y[1]);
+      }
+}
+
+DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
+  switch (p.shape) {
+    case 0: return fetch_block16<0, 0>(tb, p, w);
+    case 1: return fetch_block16<1, 0>(tb, p, w);
+    case 2: return fetch_block16<2, 0>(tb, p, w);
+    case 3: return fetch_block16<0, 1>(tb, p, w);
+    case 4: return fetch_block16<1, 1>(tb, p, w);
+    default: return fetch_block16<2, 1>(tb, p, w);
+  }
+}
+
+DRRLAB_TGFAST_TARGET inline __m512 lerp(__m512 f, __m512 a, __m512 b) {
+  return _mm512_fmadd_ps(f, _mm512_sub_ps(b, a), a);
+}
+
+DRRLAB_TGFAST_TARGET inline void store_row(double* dst, int c, __mmask16 lanes, __m512 v) {
+  _mm512_mask_storeu_pd(dst + c, static_cast<__mmask8>(lanes & 0xFF), _mm512_cvtps_pd(_mm512_castps512_ps256(v)));
+  _mm512_mask_storeu_pd(dst + c + 8, static_cast<__mmask8>(lanes >> 8),
+                        _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1))));
+}
+
+}  // namespace
+
+DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end, double* U_row,
+                                    double* valid_row, int* fallback) {
+  // Everything the loop reads, in locals (the compiler cannot keep fields of tb and fr in registers
+  // across the stores to the rows and to `fallback`).
+  __m512 vDu[3], vDr[3], vXu[3], vXr[3], vlo[3], vhi[3];
+  bool face_plane = false;  // the source lies on a face plane of the box (0 / 0 possible)
+  for (int a = 0; a < 3; ++a) {
+    vDu[a] = _mm512_set1_ps(fr.Du[a]);
+    vDr[a] = _mm512_set1_ps(static_cast<float>(fr.D0[a] + row * fr.Dv[a]));
+    vXu[a] = _mm512_set1_ps(fr.Xu[a]);
+    vXr[a] = _mm512_set1_ps(static_cast<float>(fr.X0[a] + row * fr.Xv[a]));
+    vlo[a] = _mm512_set1_ps(fr.box_lo[a]);
+    vhi[a] = _mm512_set1_ps(fr.box_hi[a]);
+    face_plane = face_plane || fr.box_lo[a] == 0.0f || fr.box_hi[a] == 0.0f;
+  }
+  const __m512 Ks = _mm512_set1_ps(fr.Ks), Ka = _mm512_set1_ps(fr.Ka), Cs = _mm512_set1_ps(fr.Cs),
+               Ct = _mm512_set1_ps(fr.Ct), Ck = _mm512_set1_ps(fr.Ck), Cl = _mm512_set1_ps(fr.Cl);
+  const __m512 ns1 = _mm512_set1_ps(static_cast<float>(tb.ns - 1)), nt1 = _mm512_set1_ps(static_cast<float>(tb.nt - 1)),
+               nK1 = _mm512_set1_ps(static_cast<float>(tb.nK - 1)), nL1 = _mm512_set1_ps(static_cast<float>(tb.nL - 1));
+  const int32_t *colA = tb.colA, *colN = tb.colN, *colM = tb.colM, *colP = tb.colP, *rowA = tb.rowA,
+                *rowN = tb.rowN, *rowM = tb.rowM, *rowP = tb.rowP;
+  const bool is16 = tb.type != 0;
+  const __m512 iota = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
+  // Margin of the support-box decisions, in t (the segment source -> pixel is t in [0, 1]): 2e-5 (0.03 mm
+  // of a 1.5 m segment) against float32 errors of t of a few 1e-7.
+  const float e = 2e-5f;
+  const __m512 ve = _mm512_set1_ps(e), vme = _mm512_set1_ps(-e), v1pe = _mm512_set1_ps(1 + e),
+               v1me = _mm512_set1_ps(1 - e);
+  // |dz| >= 1e-6 |d| of the float64 path, decided with a 1 % margin on dz^2 / |d|^2.
+  const __m512 par_hi = _mm512_set1_ps(1.01e-12f), par_lo = _mm512_set1_ps(0.99e-12f);
+  const __m512 fmax = _mm512_set1_ps(std::numeric_limits<float>::max());
+  int nfb = 0;
+  // Three passes over the row's blocks of 16 pixels (at most kMaxBlocks at a time), so that the out-of-order
+  // core overlaps blocks instead of waiting on each one's long chain (crossings -> lookup plan -> loads ->
+  // interpolation): 1. crossings, grid coordinates and the lanes to look up; 2. the plans of 16-bit
+  // blocks of the usual shape; 3. their loads and interpolation; the other blocks by the general path.
+  constexpr int kMaxBlocks = 16;
+  struct Front {
+    __m512i i, j, k, l;
+    __m512 A, B, C, D;
+    __mmask16 lanes, m, miss_ok;
+  };
+  alignas(64) Front fb[kMaxBlocks];
+  alignas(64) BlockPlan plan[kMaxBlocks];
+  bool planned[kMaxBlocks];
+  for (int c_chunk = c_begin; c_chunk < c_end; c_chunk += 16 * kMaxBlocks) {
+    const int c_chunk_end = std::min(c_end, c_chunk + 16 * kMaxBlocks);
+    const int nb = (c_chunk_end - c_chunk + 15) / 16;
+    // Pass 1.
+    for (int q = 0; q < nb; ++q) {
+      const int c = c_chunk + 16 * q;
+      const int n = std::min(16, c_chunk_end - c);
+      const __mmask16 lanes = n == 16 ? __mmask16(0xFFFF) : __mmask16((1u << n) - 1);
+      const __m512 cf = _mm512_add_ps(_mm512_set1_ps(static_cast<float>(c)), iota);
+      const __m512 dx = _mm512_fmadd_ps(cf, vDu[0], vDr[0]);
+      const __m512 dy = _mm512_fmadd_ps(cf, vDu[1], vDr[1]);
+      const __m512 dz = _mm512_fmadd_ps(cf, vDu[2], vDr[2]);
+      // Support box: t_in, t_out of x(t) = xs + t (x3 - xs).
+      __m512 tmin[3], tmax[3];
+      __mmask16 amb = 0;
+      for (int a = 0; a < 3; ++a) {
+        const __m512 X = _mm512_fmadd_ps(cf, vXu[a], vXr[a]);
+        // 1 / X: rcp14 and one Newton step (relative error ~ 2^-23: well inside the margin e)
+        // (X = 0 or tiny: r is +-inf and stays so; the step would make 0 * inf = NaN.)
+        const __m512 r = _mm512_rcp14_ps(X);
+        const __m512 inv = _mm512_mask_mov_ps(_mm512_mul_ps(r, _mm512_fnmadd_ps(X, r, two)),
+                                              _mm512_fpclass_ps_mask(r, 0x18), r);
+        const __m512 ta = _mm512_mul_ps(vlo[a], inv), tb2 = _mm512_mul_ps(vhi[a], inv);
+        tmin[a] = _mm512_min_ps(ta, tb2);
+        tmax[a] = _mm512_max_ps(ta, tb2);
+        if (face_plane) amb |= _mm512_cmp_ps_mask(X, zero, _CMP_EQ_OQ);
+      }
+      const __m512 t_in = _mm512_max_ps(_mm512_max_ps(tmin[0], tmin[1]), tmin[2]);
+      const __m512 t_out = _mm512_min_ps(_mm512_min_ps(tmax[0], tmax[1]), tmax[2]);
+      const __m512 dz2 = _mm512_mul_ps(dz, dz);
+      const __m512 n2 = _mm512_fmadd_ps(dx, dx, _mm512_fmadd_ps(dy, dy, dz2));
+      amb |= _mm512_cmp_ps_mask(n2, fmax, _CMP_NLE_UQ);  // inf, NaN
+      const __mmask16 miss = _mm512_cmp_ps_mask(t_out, _mm512_sub_ps(t_in, ve), _CMP_LT_OQ) |
+                             _mm512_cmp_ps_mask(t_out, vme, _CMP_LT_OQ) | _mm512_cmp_ps_mask(t_in, v1pe, _CMP_GT_OQ);
+      const __mmask16 chord = _mm512_cmp_ps_mask(t_out, _mm512_add_ps(t_in, ve), _CMP_GT_OQ);
+      const __mmask16 in_lo = _mm512_cmp_ps_mask(t_in, ve, _CMP_GT_OQ), out_hi = _mm512_cmp_ps_mask(t_out, v1me, _CMP_LT_OQ);
+      const __mmask16 thr = chord & in_lo & out_hi;
+      const __mmask16 part = chord & _mm512_cmp_ps_mask(t_out, ve, _CMP_GT_OQ) &
+                             _mm512_cmp_ps_mask(t_in, v1me, _CMP_LT_OQ) &
+                             (_mm512_cmp_ps_mask(t_in, vme, _CMP_LT_OQ) | _mm512_cmp_ps_mask(t_out, v1pe, _CMP_GT_OQ));
+      const __mmask16 par_ok = _mm512_cmp_ps_mask(dz2, _mm512_mul_ps(par_hi, n2), _CMP_GE_OQ);
+      const __mmask16 par_bad = _mm512_cmp_ps_mask(dz2, _mm512_mul_ps(par_lo, n2), _CMP_LE_OQ);
+      amb = (amb | ~(miss | thr | part) | (thr & ~(par_ok | par_bad))) & lanes;
+      const __mmask16 miss_ok = miss & lanes & ~amb;
+
+      Front& F = fb[q];
+      F.lanes = lanes, F.m = 0, F.miss_ok = miss_ok;
+      for (unsigned bits = amb; bits; bits &= bits - 1) fallback[nfb++] = c + __builtin_ctz(bits);
+      const __mmask16 look = thr & par_ok & lanes & ~amb;
+      if (!look) continue;  // every lane misses the volume, or is handed back
+      // Crossings and grid coordinates (every lane; only those of m are used).
+      const __m512 r0 = _mm512_rcp14_ps(dz);  // 1 / dz: rcp14 and one Newton step (relative error ~ 2^-23)
+      const __m512 inv_dz = _mm512_mul_ps(r0, _mm512_fnmadd_ps(dz, r0, two));
+      const __m512 rx = _mm512_mul_ps(dx, inv_dz), ry = _mm512_mul_ps(dy, inv_dz);
+      const __m512 fs = _mm512_fmadd_ps(Ks, rx, Cs), ft = _mm512_fmadd_ps(Ks, ry, Ct);
+      const __m512 fk = _mm512_fmadd_ps(Ka, rx, Ck), fl = _mm512_fmadd_ps(Ka, ry, Cl);
+      // 0 <= f < count - 1 for the four (ordered compares: NaN fails), as a tree.
+      const __mmask16 g_s = _mm512_cmp_ps_mask(fs, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fs, ns1, _CMP_LT_OQ);
+      const __mmask16 g_t = _mm512_cmp_ps_mask(ft, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(ft, nt1, _CMP_LT_OQ);
+      const __mmask16 g_k = _mm512_cmp_ps_mask(fk, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fk, nK1, _CMP_LT_OQ);
+      const __mmask16 g_l = _mm512_cmp_ps_mask(fl, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fl, nL1, _CMP_LT_OQ);
+      const __mmask16 m = look & (g_s & g_t) & (g_k & g_l);  // lanes to look up
+      F.m = m;
+      F.i = _mm512_cvttps_epi32(fs), F.j = _mm512_cvttps_epi32(ft);
+      F.k = _mm512_cvttps_epi32(fk), F.l = _mm512_cvttps_epi32(fl);
+      F.A = _mm512_sub_ps(fs, _mm512_cvtepi32_ps(F.i)), F.B = _mm512_sub_ps(ft, _mm512_cvtepi32_ps(F.j));
+      F.C = _mm512_sub_ps(fk, _mm512_cvtepi32_ps(F.k)), F.D = _mm512_sub_ps(fl, _mm512_cvtepi32_ps(F.l));
+    }
+    // Pass 2.
+    for (int q = 0; q < nb; ++q) {
+      const Front& F = fb[q];
+      planned[q] = false;
+      if (is16 && F.m) {
+        const __m256i iw = _mm512_cvtepi32_epi16(F.i);
+        const __m512i iw2 =
+            _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
+        planned[q] = plan_block16(tb, F.m, F.i, F.j, F.k, F.l, iw2, &plan[q]);
+      }
+    }
+    // Pass 3.
+    for (int q = 0; q < nb; ++q) {
+      const Front& F = fb[q];
+      const int c = c_chunk + 16 * q;
+      const __m512i i = F.i, j = F.j, k = F.k, l = F.l;
+      const __m512 A = F.A, B = F.B, C = F.C, D = F.D;
+      const __mmask16 m = F.m, lanes = F.lanes;
+      __m512 U = zero;
+      __mmask16 ok = 0;
+      __m512 g[4];
+      __m512i w[4][2];
+      if (planned[q]) {
+        fetch_block16(tb, plan[q], w);
+        ok = m;
+        for (int b = 0; b < 4; ++b) {
+          __m512 v00, v10, v01, v11;
+          decode16(tb, w[b][0], &v00, &v10);
+          decode16(tb, w[b][1], &v01, &v11);
+          g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+        }
+        U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
+      } else if (m) {
+        __m512i iw2 = _mm512_setzero_si512();
+        if (is16) {
+          const __m256i iw = _mm512_cvtepi32_epi16(i);
+          iw2 = _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
+        }
+        // General case: per-lane index data and validity, then groups of lanes (16-bit) or gathers.
+        const PairLookup pk = pair_lookup(k, m), pl = pair_lookup(l, m);
+        __m512i cA[2], cN[2], cM[2], cP[2], rA[2], rN[2], rM[2], rP[2];
+        lookup(pk, colA, &cA[0], &cA[1]);
+        lookup(pk, colN, &cN[0], &cN[1]);
+        lookup(pk, colM, &cM[0], &cM[1]);
+        lookup(pk, colP, &cP[0], &cP[1]);
+        lookup(pl, rowA, &rA[0], &rA[1]);
+        lookup(pl, rowN, &rN[0], &rN[1]);
+        lookup(pl, rowM, &rM[0], &rM[1]);
+        lookup(pl, rowP, &rP[0], &rP[1]);
+        // Columns i, i + 1 store offsets k and k + 1 and rows j, j + 1 store l and l + 1:
+        // 0 <= i - colA <= colN - 2, i.e. (unsigned) (i - colA) < colM = max(colN - 1, 0); alike j.
+        const __m512i di0 = _mm512_sub_epi32(i, cA[0]), di1 = _mm512_sub_epi32(i, cA[1]);
+        const __m512i dj0 = _mm512_sub_epi32(j, rA[0]), dj1 = _mm512_sub_epi32(j, rA[1]);
+        ok = m & (_mm512_cmplt_epu32_mask(di0, cM[0]) & _mm512_cmplt_epu32_mask(di1, cM[1])) &
+             (_mm512_cmplt_epu32_mask(dj0, rM[0]) & _mm512_cmplt_epu32_mask(dj1, rM[1]));
+        if (ok) {
+          // index (i, j, k + dk, l + dl) = rb + i, rb = rowP + rowN colP - colA + colN (j - rowA)
+          __m512i rb[4];
+          for (int b = 0; b < 4; ++b) {
+            const int dk = b & 1, dl = b >> 1;
+            rb[b] = _mm512_add_epi32(_mm512_add_epi32(rP[dl], _mm512_mullo_epi32(rN[dl], cP[dk])),
+                                     _mm512_sub_epi32(_mm512_mullo_epi32(cN[dk], dl ? dj1 : dj0), cA[dk]));
+          }
+          if (is16) {
+            load_cells16(tb, ok, rb, cN, i, k, l, j, iw2, w);
+            for (int b = 0; b < 4; ++b) {
+              __m512 v00, v10, v01, v11;
+              decode16(tb, w[b][0], &v00, &v10);
+              decode16(tb, w[b][1], &v01, &v11);
+              g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+            }
+          } else {
+            const __m512i one_i = _mm512_set1_epi32(1);
+            for (int b = 0; b < 4; ++b) {
+              const __m512i idx = _mm512_add_epi32(rb[b], i), idx1 = _mm512_add_epi32(idx, cN[b & 1]);  // rows j, j + 1
+              const __m512 v00 = _mm512_mask_i32gather_ps(zero, ok, idx, tb.v32, 4);
+              const __m512 v10 = _mm512_mask_i32gather_ps(zero, ok, _mm512_add_epi32(idx, one_i), tb.v32, 4);
+              const __m512 v01 = _mm512_mask_i32gather_ps(zero, ok, idx1, tb.v32, 4);
+              const __m512 v11 = _mm512_mask_i32gather_ps(zero, ok, _mm512_add_epi32(idx1, one_i), tb.v32, 4);
+              g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+            }
+          }
+          U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
+        }
+      }
+      if (U_row) store_row(U_row, c, lanes, U);
+      store_row(valid_row, c, lanes, _mm512_maskz_mov_ps(ok | F.miss_ok, one));
+    }
+  }
+  return nfb;
+}
+
+#pragma GCC diagnostic pop
+
+#else
+
+bool available() { return false; }
+int render_row(const Table&, const Frame&, int, int, int, double*, double*, int*) { return 0; }
+
+#endif
+
+}  // namespace drrlab::tgfast

@@ -1,0 +1,90 @@
+// drrlab: the Transgraph's float32 lookup (render.precision "float32"; reference/transgraph.h,
+// "Rendering"), AVX-512: sixteen pixels of a row at a time.
+//
+// What it computes is the float64 renderer's U and valid, in float32 arithmetic:
+//   d = p3 - p0 (TG) and x3 - xs (the support box's index frame) are affine in the pixel column:
+//   each row's start is computed in double and rounded to float once, then d = d_row + col du.
+//   The support-box test (misses / through / partial) and the parallel-ray test are decided in
+//   float with a margin (2e-5 of the segment for t, 1 % for |dz| / |d|; reciprocals by rcp14 and a
+//   Newton step); a pixel inside the margin
+//   (a ray grazing the support box, a source or pixel on its surface) is handed back to the caller,
+//   which computes it with the float64 path.
+//   Crossings: rx = dx / dz, ry = dy / dz; grid coordinates fs = (p0x - s_lo) / ds - p0z / ds rx
+//   (and alike ft), offsets fk = z_t / dc rx - k_min, fl = z_t / dc ry - l_min (eq. 3.30-3.37
+//   with lambda folded in).
+//   The 16 neighbours are stored iff columns i and i + 1 store offsets k and k + 1 and rows j and
+//   j + 1 store l and l + 1 (the offset-major index: per k an interval of columns, per l one of rows;
+//   equivalent to the sub-array test of the float64 path); they are four pairs (i, i + 1) in rows j and
+//   j + 1 of the four C0 images (k + dk, l + dl). Quadrilinear interpolation (eq. 3.8-3.15) with fused
+//   multiply-adds, over C0 first, then over the offsets.
+// A row is done in blocks of 16 pixels and three passes over up to 16 blocks (so that the out-of-order
+// core overlaps blocks rather than waiting on each block's long dependency chain): 1. the crossings,
+// grid coordinates and support-box decisions; 2. a plan per block; 3. the loads and interpolation.
+//   Block path (16-bit tables, the usual case): the crossings are monotone along a row (ratios of affine
+//   functions of the column), so the first and last lanes bound the block: when it spans at most two
+//   offsets k, two l, three C0 rows and 31 columns, all stored, one 32-value window per C0 image
+//   (k0 .. k0 + 2, l0 .. l0 + 1 + sl) and row is loaded and word-permuted into the lanes' pairs, then
+//   blended by the lanes' (k - k0, l - l0, j - j0): no gathers and no per-lane index data (a plan is
+//   the windows' addresses from a per-table (k, l) base table). Each pixel row prefetches the next C0
+//   row of its windows.
+//   General path (other blocks, float32 tables): per-lane index data (a 16-entry window permute when
+//   the lanes' offsets span at most 15 entries, gathers otherwise), a per-lane validity test, then
+//   groups of lanes sharing (k, l, j) reading windows (16-bit values) or gathers (float32 values).
+//
+// Differences from the float64 path: U agrees to float32 rounding (a few 1e-6 of the range of U;
+// measured by drrlab bench transgraph, column f32err, and tested). At the stored
+// region's border a pixel can be valid in one path and not in the other (each decides from its own
+// coordinates; neither reads a value that is not stored). Requests with L or derivatives run the
+// float64 path.
+#pragma once
+
+#include <cstdint>
+#include <vector>
+
+namespace drrlab {
+struct TransgraphTable;
+struct TransgraphOffsetMajor;
+
+namespace tgfast {
+
+// Fills the kernel's int32 index of an offset-major table (TransgraphOffsetMajor::fast_ok and after)
+// from its ranges and prefix sums; index_offset_major calls it.
+void build_index(TransgraphOffsetMajor& om);
+
+// A table's data as the kernel reads it (pointers into the table; no copy).
+struct Table {
+  const uint16_t* v16 = nullptr;  // float16 / quantised16 values
+  const float* v32 = nullptr;     // float32 values
+  int type = 0;                   // 0 float32, 1 float16, 2 quantised16
+  float q_scale = 0, q_offset = 0;
+  int64_t count = 0;  // values
+  int32_t ns = 0, nt = 0, nK = 0, nL = 0;
+  // TransgraphOffsetMajor's int32 index (colA ... rowP, E; see there).
+  const int32_t *colA = nullptr, *colN = nullptr, *colM = nullptr, *colP = nullptr;
+  const int32_t *rowA = nullptr, *rowN = nullptr, *rowM = nullptr, *rowP = nullptr, *E = nullptr;
+  int64_t E_pitch = 0;
+};
+// False when the table cannot take this path (not offset-major, more than 2^31 - 64 values, ...).
+bool make_table(const TransgraphTable& tb, Table* out);
+
+// Per render: the affine forms of the pixel's segment (see the header comment).
+struct Frame {
+  double D0[3], Dv[3];  // d = p3 - p0 = D0 + col Du + row Dv (TG, mm)
+  float Du[3];
+  double X0[3], Xv[3];  // x3 - xs in the support box's index frame
+  float Xu[3];
+  float box_lo[3], box_hi[3];  // -1 - xs, n - xs per axis
+  float Cs, Ct, Ks, Ka, Ck, Cl;  // fs = Cs + Ks rx, ft = Ct + Ks ry, fk = Ck + Ka rx, fl = Cl + Ka ry
+};
+
+// True on CPUs with AVX-512 F/BW/VL/DQ and F16C (and on builds for x86-64).
+bool available();
+
+// Pixels [c_begin, c_end) of `row`: writes U_row[c] (when U_row is not null) and valid_row[c] for
+// each, and returns how many columns it handed back in `fallback` (room for c_end - c_begin):
+// the caller computes those with the float64 path.
+int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end, double* U_row,
+               double* valid_row, int* fallback);
+
+}  // namespace tgfast
+}  // namespace drrlab
