@@ -985,7 +985,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   // render.precision "float32": U and valid by the AVX-512 float32 kernel (reference/transgraph_fast.h),
   // which hands the pixels it cannot decide safely in float back to the float64 code below.
   tgfast::Table fast_table;
-  const bool fast = float32_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
+  const bool fast = float32_ && simd_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
   tgfast::Frame frame{};
   // Tall tiles: a pixel row reads about one C0 row beyond the one before (the kernel prefetches it), so
   // fewer tiles start cold.
@@ -1067,14 +1067,20 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
       for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {
         constexpr int kChunk = 256;
         int handed_back[kChunk];
+        tgfast::PathCounts counts;
+        int64_t handed = 0;
         for (int row = rows.begin(); row < rows.end(); ++row)
           for (int c = cols.begin(); c < cols.end(); c += kChunk) {
             const int c_end = std::min(c + kChunk, cols.end());
             const size_t px = static_cast<size_t>(row) * W;
             const int n = tgfast::render_row(fast_table, frame, row, c, c_end, U_ch ? U_ch + px : nullptr,
-                                             valid_ch + px, handed_back);
+                                             valid_ch + px, handed_back, &counts);
             for (int q = 0; q < n; ++q) pixel(row, handed_back[q]);
+            handed += n;
           }
+        fast_counts_.block += counts.block;
+        fast_counts_.general += counts.general;
+        fast_counts_.handed_back += handed;
         return int64_t{0};
       }, kFastRowGrain, 64);
       return;

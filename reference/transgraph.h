@@ -95,6 +95,7 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <bit>
 #include <cstdint>
 #include <filesystem>
@@ -353,6 +354,14 @@ class TransgraphRenderer : public Renderer {
   // AVX-512 keep the float64 path). Default false (float64).
   void set_float32(bool on) { float32_ = on; }
   bool float32() const { return float32_; }
+  // false: no AVX-512 kernel even where the CPU has it (float32 requests run the float64 path; tests).
+  void set_simd(bool on) { simd_ = on; }
+  // What the float32 kernel did, summed over renders (tests, bench): blocks of 16 pixels by path
+  // (reference/transgraph_fast.h) and pixels it handed back to the float64 code.
+  struct FastCounts {
+    std::atomic<int64_t> block{0}, general{0}, handed_back{0};
+  };
+  const FastCounts& fast_counts() const { return fast_counts_; }
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
   // Renders with an explicit table (tests, benchmarks).
@@ -363,7 +372,8 @@ class TransgraphRenderer : public Renderer {
 
  private:
   const Transgraph& tg_;
-  bool float32_ = false;
+  bool float32_ = false, simd_ = true;
+  mutable FastCounts fast_counts_;
 };
 
 }  // namespace drrlab

@@ -335,7 +335,7 @@ DRRLAB_TGFAST_TARGET inline void store_row(double* dst, int c, __mmask16 lanes, 
 }  // namespace
 
 DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end, double* U_row,
-                                    double* valid_row, int* fallback) {
+                                    double* valid_row, int* fallback, PathCounts* counts) {
   // Everything the loop reads, in locals (the compiler cannot keep fields of tb and fr in registers
   // across the stores to the rows and to `fallback`).
   __m512 vDu[3], vDr[3], vXu[3], vXr[3], vlo[3], vhi[3];
@@ -471,6 +471,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       __m512 g[4];
       __m512i w[4][2];
       if (planned[q]) {
+        ++counts->block;
         fetch_block16(tb, plan[q], w);
         ok = m;
         for (int b = 0; b < 4; ++b) {
@@ -481,6 +482,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
         }
         U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
       } else if (m) {
+        ++counts->general;
         __m512i iw2 = _mm512_setzero_si512();
         if (is16) {
           const __m256i iw = _mm512_cvtepi32_epi16(i);
@@ -545,7 +547,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
 #else
 
 bool available() { return false; }
-int render_row(const Table&, const Frame&, int, int, int, double*, double*, int*) { return 0; }
+int render_row(const Table&, const Frame&, int, int, int, double*, double*, int*, PathCounts*) { return 0; }
 
 #endif
 

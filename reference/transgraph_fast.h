@@ -80,11 +80,16 @@ struct Frame {
 // True on CPUs with AVX-512 F/BW/VL/DQ and F16C (and on builds for x86-64).
 bool available();
 
+// Blocks of 16 pixels that looked up at least one pixel, by path (tests, bench).
+struct PathCounts {
+  int64_t block = 0, general = 0;
+};
+
 // Pixels [c_begin, c_end) of `row`: writes U_row[c] (when U_row is not null) and valid_row[c] for
 // each, and returns how many columns it handed back in `fallback` (room for c_end - c_begin):
-// the caller computes those with the float64 path.
+// the caller computes those with the float64 path. Adds its blocks to *counts.
 int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end, double* U_row,
-               double* valid_row, int* fallback);
+               double* valid_row, int* fallback, PathCounts* counts);
 
 }  // namespace tgfast
 }  // namespace drrlab

@@ -193,6 +193,19 @@ TEST(SceneExample, OptionalFieldsAreRead) {
   EXPECT_EQ(s.poses[1].rotation(), Mat3::Identity());
 }
 
+// render.precision (addition): "float64" by default; "float32" for the Transgraph only.
+TEST(SceneExample, PrecisionIsFloat64UnlessTheTransgraphAsksForFloat32) {
+  json j = example();
+  EXPECT_EQ(parse_scene(j, "x/scene.json").render.precision, "float64");
+  j["render"] = json::parse(R"({ "method": "transgraph", "transgraph": "t.tg", "precision": "float32" })");
+  EXPECT_EQ(parse_scene(j, "x/scene.json").render.precision, "float32");
+  expect_scene_error(with(j, "/render/precision", "float16"), {"render.precision", "float64", "float32"});
+  expect_scene_error(with(j, "/render/precision", 32), {"render.precision"});
+  json exact = example();
+  exact["render"]["precision"] = "float32";
+  expect_scene_error(exact, {"render.precision", "transgraph", "exact"});
+}
+
 // ---------------------------------------------------------------------------------
 // Pinhole imagers
 // ---------------------------------------------------------------------------------

@@ -1,0 +1,322 @@
+// Tests of the Transgraph's float32 lookup (reference/transgraph_fast.h, render.precision "float32"):
+// agreement with the float64 path for every value type, both of its paths (block and general),
+// masked tails, the stiff cases (axis-parallel rays, rays parallel to C0 and C1, a source inside the
+// support box, rays grazing it, poses outside the range), determinism and the scene setting.
+// The float64 path is the reference here: its own accuracy is tested in transgraph_test.cpp.
+#include "reference/transgraph_fast.h"
+
+#include <gtest/gtest.h>
+#include <tbb/global_control.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "reference/phantom.h"
+#include "reference/renderers.h"
+#include "reference/transgraph.h"
+#include "src/scene.h"
+#include "tests/test_util.h"
+
+namespace drrlab {
+namespace {
+
+// A voxelised phantom, an imager of odd size (masked tails in every row) and its Transgraph in the
+// three value types (offset-major, the layout the kernel reads).
+struct FastFixture {
+  Volume mu;
+  Imager imager;
+  TransgraphSettings settings;
+  Transgraph tg;
+  std::vector<TransgraphTable> tables;  // float32, float16, quantised16
+  static FastFixture& get() {
+    static FastFixture f;
+    return f;
+  }
+  FastFixture() {
+    const EllipsoidPhantom phantom({{Vec3(0, 0, 0), Vec3(60, 50, 65), Vec3(0, 0, 0), 0.02},
+                                    {Vec3(15, -10, 5), Vec3(20, 15, 25), Vec3(10, 20, 30), 0.015},
+                                    {Vec3(-20, 15, -10), Vec3(12, 18, 10), Vec3(-15, 5, 40), -0.01}},
+                                   "fast test phantom");
+    mu = voxelize(phantom, {40, 36, 44}, Vec3(-75, -70, -80), Vec3(75, 70, 80), 2);
+    imager.name = "ap";
+    imager.source_w_mm = Vec3(0, 0, -1000);
+    imager.center_w_mm = Vec3(0, 0, 500);
+    imager.u_w = Vec3::UnitX();
+    imager.v_w = Vec3::UnitY();
+    imager.cols = 101;  // odd: column 50 is exactly on the central ray (axis-parallel in x)
+    imager.rows = 77;
+    imager.du_mm = imager.dv_mm = 3.0;
+    settings.pose_range = {{-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}};
+    settings.value_type = "float32";
+    TransgraphBuildOptions opt;
+    opt.progress = false;
+    tg = build_transgraph(mu, {imager}, settings, opt);
+    tables.push_back(tg.tables[0]);
+    for (auto type : {TransgraphValueType::kFloat16, TransgraphValueType::kQuantised16})
+      tables.push_back(relayout_transgraph(convert_transgraph_values(tg.tables[0], type), TransgraphLayout::kOffsetMajor));
+  }
+};
+
+Pose random_pose(std::mt19937_64& rng, double half_range) {
+  std::uniform_real_distribution<double> u(-half_range, half_range);
+  Pose p;
+  for (auto& v : p.values) v = u(rng);
+  return p;
+}
+
+struct Agreement {
+  double max_rel = 0;       // max |U32 - U64| / range of U64 over pixels valid in both
+  int64_t valid_diff = 0;   // pixels valid in one path only
+  int64_t pixels = 0, valid_both = 0;
+};
+
+// Renders with both precisions and compares; every channel must be finite and invalid pixels 0.
+Agreement compare_precisions(const TransgraphRenderer& r64, const TransgraphRenderer& r32, const TransgraphTable& tb,
+                             const Imager& im, const Pose& pose) {
+  RenderRequest req;
+  const Image a = r32.render_table(tb, im, pose, req), b = r64.render_table(tb, im, pose, req);
+  const auto &Ua = a.channel("U"), &Ub = b.channel("U"), &va = a.channel("valid"), &vb = b.channel("valid");
+  double lo = 0, hi = 0;
+  for (double x : Ub) lo = std::min(lo, x), hi = std::max(hi, x);
+  Agreement g;
+  g.pixels = static_cast<int64_t>(Ua.size());
+  for (size_t p = 0; p < Ua.size(); ++p) {
+    EXPECT_TRUE(std::isfinite(Ua[p]) && std::isfinite(va[p])) << p;
+    EXPECT_TRUE(va[p] == 0.0 || va[p] == 1.0) << p;
+    if (va[p] == 0.0) {
+      EXPECT_EQ(Ua[p], 0.0) << p;
+    }
+    if ((va[p] > 0.5) != (vb[p] > 0.5)) {
+      ++g.valid_diff;
+    } else if (va[p] > 0.5) {
+      ++g.valid_both;
+      if (hi > lo) g.max_rel = std::max(g.max_rel, std::abs(Ua[p] - Ub[p]) / (hi - lo));
+    }
+  }
+  return g;
+}
+
+// A Transgraph renderer with render.precision "float32".
+struct Float32Renderer : TransgraphRenderer {
+  explicit Float32Renderer(const Transgraph& tg) : TransgraphRenderer(tg) { set_float32(true); }
+};
+
+TEST(TransgraphFast, MatchesTheFloat64PathForEveryValueType) {
+  FastFixture& f = FastFixture::get();
+  const TransgraphRenderer r64(f.tg);
+  const char* names[3] = {"float32", "float16", "quantised16"};
+  for (size_t t = 0; t < f.tables.size(); ++t) {
+    const Float32Renderer r32(f.tg);
+    std::mt19937_64 rng(11 + t);
+    Agreement worst;
+    for (int n = 0; n < 14; ++n) {
+      // 12 poses inside the range, 2 outside it (invalid pixels).
+      const Agreement g = compare_precisions(r64, r32, f.tables[t], f.imager, random_pose(rng, n < 12 ? 5.0 : 12.0));
+      worst.max_rel = std::max(worst.max_rel, g.max_rel);
+      worst.valid_diff += g.valid_diff;
+      worst.pixels += g.pixels;
+      worst.valid_both += g.valid_both;
+    }
+    std::printf("%-12s max |U32 - U64| %.2e of range, valid differs at %lld of %lld pixels; blocks %lld by the "
+                "block path, %lld general, %lld pixels handed back\n",
+                names[t], worst.max_rel, (long long)worst.valid_diff, (long long)worst.pixels,
+                (long long)r32.fast_counts().block, (long long)r32.fast_counts().general,
+                (long long)r32.fast_counts().handed_back);
+    EXPECT_LT(worst.max_rel, 2e-5) << names[t];
+    EXPECT_LE(worst.valid_diff, worst.pixels / 1000) << names[t];  // region borders only
+    EXPECT_GT(worst.valid_both, worst.pixels / 2) << names[t];
+    if (tgfast::available()) {
+      EXPECT_GT(r32.fast_counts().block + r32.fast_counts().general, 0) << names[t];
+      if (t > 0) {
+        EXPECT_GT(r32.fast_counts().block, 0) << names[t];  // 16-bit tables: the block path
+      }
+    }
+  }
+}
+
+// Rows that are not along the C0 axes (the detector turned 30 degrees about the beam) cross several C0
+// rows per block of 16 pixels: the general path serves them, and agrees as well.
+TEST(TransgraphFast, TheGeneralPathServesTiltedRowsAndAgrees) {
+  FastFixture& f = FastFixture::get();
+  Imager tilted = f.imager;
+  const double c = std::cos(30 * M_PI / 180), s = std::sin(30 * M_PI / 180);
+  tilted.u_w = Vec3(c, s, 0);
+  tilted.v_w = Vec3(-s, c, 0);
+  tilted.du_mm = tilted.dv_mm = 2.0;
+  const TransgraphRenderer r64(f.tg);
+  for (size_t t = 0; t < f.tables.size(); ++t) {
+    const Float32Renderer r32(f.tg);
+    std::mt19937_64 rng(3);
+    for (int n = 0; n < 4; ++n) {
+      const Agreement g = compare_precisions(r64, r32, f.tables[t], tilted, random_pose(rng, 3.0));
+      EXPECT_LT(g.max_rel, 2e-5) << t;
+      EXPECT_LE(g.valid_diff, g.pixels / 500) << t;
+    }
+    if (tgfast::available()) {
+      EXPECT_GT(r32.fast_counts().general, 0) << t;
+    }
+  }
+}
+
+// Image sizes that leave partial blocks of 16 in every row, and single pixels.
+TEST(TransgraphFast, OddSizesAndMaskedTails) {
+  FastFixture& f = FastFixture::get();
+  const TransgraphRenderer r64(f.tg);
+  const Float32Renderer r32(f.tg);
+  for (auto [cols, rows] : {std::pair{37, 23}, std::pair{1, 1}, std::pair{17, 1}, std::pair{16, 3}, std::pair{300, 2}}) {
+    Imager im = f.imager;
+    im.cols = cols, im.rows = rows;
+    im.du_mm = im.dv_mm = 300.0 / std::max(cols, rows);
+    const Agreement g = compare_precisions(r64, r32, f.tables[1], im, Pose{});
+    EXPECT_LT(g.max_rel, 2e-5) << cols << "x" << rows;
+    EXPECT_EQ(g.valid_diff, 0) << cols << "x" << rows;
+  }
+}
+
+// Stiff cases: the central column is exactly parallel to an index axis of the volume (1 / 0 in the
+// support-box test); rays exactly in a plane z = 0 are parallel to C0 and C1 (invalid); rays grazing the
+// support box (undecidable in float: handed back to the float64 code); a source inside the volume
+// (partial segments: invalid, as in float64).
+TEST(TransgraphFast, StiffGeometries) {
+  FastFixture& f = FastFixture::get();
+  const TransgraphRenderer r64(f.tg);
+  const TransgraphTable& tb = f.tables[1];
+  {  // axis-parallel: column 50 of 101 at x = 0
+    const Float32Renderer r32(f.tg);
+    const Agreement g = compare_precisions(r64, r32, tb, f.imager, Pose{});
+    EXPECT_LT(g.max_rel, 2e-5);
+    EXPECT_EQ(g.valid_diff, 0);
+    if (tgfast::available()) {
+      EXPECT_GT(r32.fast_counts().block, 0);
+    }
+  }
+  {  // side view: the middle row lies in the plane z = 0
+    Imager side = f.imager;
+    side.source_w_mm = Vec3(-1000, 0, 0);
+    side.center_w_mm = Vec3(500, 0, 0);
+    side.u_w = Vec3::UnitY();
+    side.v_w = Vec3::UnitZ();
+    side.cols = 33;
+    side.rows = 15;
+    side.du_mm = side.dv_mm = 4.0;
+    const Float32Renderer r32(f.tg);
+    const Agreement g = compare_precisions(r64, r32, tb, side, Pose{});
+    EXPECT_EQ(g.valid_diff, 0);
+    const Image a = r32.render_table(tb, side, Pose{}, RenderRequest{});
+    for (int c = 0; c < side.cols; ++c) EXPECT_EQ(a.channel("valid")[size_t(7 * side.cols + c)], 0.0) << c;
+  }
+  {  // grazing: a wide detector whose rays sweep across the support box's silhouette
+    Imager wide = f.imager;
+    wide.cols = 160, wide.rows = 40;
+    wide.du_mm = wide.dv_mm = 2.5;
+    const Float32Renderer r32(f.tg);
+    RenderRequest req;
+    const Image a = r32.render_table(tb, wide, Pose{}, req), b = r64.render_table(tb, wide, Pose{}, req);
+    const Agreement g = compare_precisions(r64, r32, tb, wide, Pose{});
+    EXPECT_LT(g.max_rel, 2e-5);
+    EXPECT_EQ(g.valid_diff, 0);
+    // Misses are exactly 0 and valid in both.
+    for (size_t p = 0; p < a.channel("U").size(); ++p)
+      if (b.channel("U")[p] == 0.0 && b.channel("valid")[p] == 1.0) {
+        EXPECT_EQ(a.channel("valid")[p], 1.0) << p;
+      }
+  }
+  {  // source inside the volume: every pixel is handed back or decided as the float64 path decides
+    Imager inside = f.imager;
+    inside.source_w_mm = Vec3(0, 0, -10);
+    const Float32Renderer r32(f.tg);
+    RenderRequest req;
+    const Image a = r32.render_table(tb, inside, Pose{}, req), b = r64.render_table(tb, inside, Pose{}, req);
+    EXPECT_EQ(a.channel("valid"), b.channel("valid"));
+    EXPECT_EQ(a.channel("U"), b.channel("U"));  // all invalid (0) or handed back (float64 values)
+  }
+}
+
+// L and derivative channels are not the kernel's: such requests run the float64 path, bit for bit.
+TEST(TransgraphFast, DerivativeRequestsKeepTheFloat64Path) {
+  FastFixture& f = FastFixture::get();
+  const TransgraphRenderer r64(f.tg);
+  const Float32Renderer r32(f.tg);
+  RenderRequest req;
+  req.derivatives = true;
+  std::mt19937_64 rng(8);
+  const Pose pose = random_pose(rng, 4.0);
+  for (const auto& tb : f.tables) {
+    const Image a = r32.render_table(tb, f.imager, pose, req), b = r64.render_table(tb, f.imager, pose, req);
+    EXPECT_EQ(a.names, b.names);
+    EXPECT_EQ(a.channels, b.channels);
+  }
+  EXPECT_EQ(r32.fast_counts().block + r32.fast_counts().general, 0);
+}
+
+TEST(TransgraphFast, ThreadCountDoesNotChangeTheImage) {
+  FastFixture& f = FastFixture::get();
+  const Float32Renderer r32(f.tg);
+  std::mt19937_64 rng(21);
+  const Pose pose = random_pose(rng, 5.0);
+  Image one;
+  {
+    tbb::global_control gc(tbb::global_control::max_allowed_parallelism, 1);
+    one = r32.render_table(f.tables[1], f.imager, pose, RenderRequest{});
+  }
+  const Image all = r32.render_table(f.tables[1], f.imager, pose, RenderRequest{});
+  EXPECT_EQ(one.channels, all.channels);
+}
+
+// Without AVX-512 (or with the kernel switched off, as here) the float32 request renders with the
+// float64 code: the same image.
+TEST(TransgraphFast, WithoutTheKernelFloat32IsTheFloat64Path) {
+  FastFixture& f = FastFixture::get();
+  const TransgraphRenderer r64(f.tg);
+  Float32Renderer r32(f.tg);
+  r32.set_simd(false);
+  const Image a = r32.render_table(f.tables[1], f.imager, Pose{}, RenderRequest{});
+  const Image b = r64.render_table(f.tables[1], f.imager, Pose{}, RenderRequest{});
+  EXPECT_EQ(a.channels, b.channels);
+  EXPECT_EQ(r32.fast_counts().block + r32.fast_counts().general, 0);
+}
+
+// The scene's render.precision reaches the renderer (make_renderer on a written Transgraph file).
+TEST(TransgraphFast, SceneSettingSelectsTheKernel) {
+  FastFixture& f = FastFixture::get();
+  const auto dir = test::scratch_dir();
+  Transgraph tg16 = f.tg;
+  tg16.tables = {f.tables[1]};
+  tg16.settings.value_type = "float16";
+  write_transgraph(dir / "phantom.tg", tg16, {f.imager}, f.mu);
+  const Transgraph loaded = read_transgraph(dir / "phantom.tg");
+  SceneData data;
+  data.mu = f.mu;
+  nlohmann::json j = {{"scene", "drrlab-1"},
+                      {"volume", {{"file", "unused.nii"}}},
+                      {"imagers", nlohmann::json::array({{{"name", "ap"},
+                                                          {"source", {0, 0, -1000}},
+                                                          {"detector",
+                                                           {{"center", {0, 0, 500}},
+                                                            {"u", {1, 0, 0}},
+                                                            {"v", {0, 1, 0}},
+                                                            {"pixels", {101, 77}},
+                                                            {"spacing", {3.0, 3.0}}}}}})},
+                      {"poses", nlohmann::json::array({{{"parameterization", "euler"}, {"values", {1, -2, 0.5, 2, -1, 3}}}})},
+                      {"render", {{"method", "transgraph"}, {"transgraph", (dir / "phantom.tg").string()},
+                                  {"precision", "float32"}}},
+                      {"output", {{"path", (dir / "out.exr").string()}}}};
+  const Scene scene = parse_scene(j, dir / "scene.json");
+  const auto renderer = make_renderer(scene, data);
+  const Image a = renderer->render(scene.imagers[0], scene.poses[0], RenderRequest{});
+  const Float32Renderer r32(loaded);
+  const Image b = r32.render(scene.imagers[0], scene.poses[0], RenderRequest{});
+  EXPECT_EQ(a.channels, b.channels);
+  j["render"]["precision"] = "float64";
+  const Scene scene64 = parse_scene(j, dir / "scene.json");
+  const Image c = make_renderer(scene64, data)->render(scene64.imagers[0], scene64.poses[0], RenderRequest{});
+  const Image d = TransgraphRenderer(loaded).render(scene64.imagers[0], scene64.poses[0], RenderRequest{});
+  EXPECT_EQ(c.channels, d.channels);
+}
+
+}  // namespace
+}  // namespace drrlab
