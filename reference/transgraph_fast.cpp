@@ -211,26 +211,29 @@ DRRLAB_TGFAST_TARGET inline void load_cells16(const Table& tb, __mmask16 ok, con
   }
 }
 
-
-// 16-bit tables, the usual case: the lanes m (crossings monotone along the row) span at most two
+// The usual case: the lanes m (crossings monotone along the row) span at most three
 // offsets k, two offsets l and three C0 rows j (k in [k0, k0 + sk], l in [l0, l0 + sl], j in [j0, j0 + sj];
-// sk, sl <= 1, sj <= 2) and at most 31 columns i, and every column and row they can read is stored. Then
-// one window of 32 values per (a, b) image (k0 .. k0 + 2) x (l0 .. l0 + 1 + sl) and row (j0 .. j0 + 1 + sj)
-// serves all lanes (18 to 36 loads and word permutes, and blends by the lanes' k - k0, l - l0, j - j0),
-// with no per-lane index data. The k extent is fixed (a window that sk = 0 does not need is loaded and
-// not used) and the (sj, sl) shape is a template argument of fetch_block16: no data-dependent branch
-// inside a block.
+// sk, sj <= 2, sl <= 1) and at most 31 columns i, and every column and row they can read is stored. Then
+// one window of 32 values per (a, b) image (k0 .. k0 + 2 or 3) x (l0 .. l0 + 1 + sl) and row
+// (j0 .. j0 + 1 + sj) serves all lanes (18 to 48 loads and word permutes, and blends by the lanes'
+// k - k0, l - l0, j - j0), with no per-lane index data. For sk <= 1 the k extent is 3 images (a window
+// that sk = 0 does not need is loaded and not used); the (sj, sl, sk == 2) shape is a template argument
+// of fetch_block16: no data-dependent branch inside a block.
 struct BlockPlan {
   __m512i perm;        // words i - i0 (low half) and i + 1 - i0 (high half)
-  int64_t e[3][3];     // element of value (i0, j0) of image (k0 + a, l0 + b)
-  int64_t stride[3];   // row stride of the images of offset k0 + a
-  __mmask32 mk, ml, mj1, mj2;  // lanes (both word halves) at k0 + 1, l0 + 1, j0 + 1 or more, j0 + 2
-  int shape;           // sj + 3 sl
+  int64_t e[4][3];     // element of value (i0, j0) of image (k0 + a, l0 + b)
+  int64_t stride[4];   // row stride of the images of offset k0 + a
+  __m512i rel;         // i - i0 (float32 tables)
+  // Lanes (both word halves) at k0 + 1 or more, k0 + 2, l0 + 1, j0 + 1 or more, j0 + 2; and as lanes.
+  __mmask32 mk1, mk2, ml, mj1, mj2;
+  __mmask16 qk1, qk2, ql, qj1, qj2;
+  int shape;           // sj + 3 sl + 6 (sk == 2)
 };
 
-// The plan of a block; false when the block is not such a case.
-DRRLAB_TGFAST_TARGET inline bool plan_block16(const Table& tb, __mmask16 m, __m512i i, __m512i j, __m512i k,
-                                              __m512i l, __m512i iw2, BlockPlan* p) {
+// The plan of a block; false when the block is not such a case. (float32 tables: the same windows of 32
+// values, as two registers permuted lane-wise.)
+DRRLAB_TGFAST_TARGET inline bool plan_block(const Table& tb, __mmask16 m, __m512i i, __m512i j, __m512i k,
+                                            __m512i l, BlockPlan* p) {
   const int f = __builtin_ctz(m), L = 31 - __builtin_clz(m);
   // Lanes f and L of i, j (q0) and of k, l (q1): i_f, i_L, j_f, j_L and k_f, k_L, l_f, l_L.
   const __m512i sel = _mm512_setr_epi32(f, L, 16 + f, 16 + L, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
@@ -243,17 +246,18 @@ DRRLAB_TGFAST_TARGET inline bool plan_block16(const Table& tb, __mmask16 m, __m5
   const int32_t i0 = std::min(i_f, i_L), i1 = std::max(i_f, i_L);
   const int32_t k0 = std::min(k_f, k_L), j0 = std::min(j_f, j_L), l0 = std::min(l_f, l_L);
   const int32_t sk = std::max(k_f, k_L) - k0, sj = std::max(j_f, j_L) - j0, sl = std::max(l_f, l_L) - l0;
-  bool bad = (sk > 1) | (sj > 2) | (sl > 1) | (i1 - i0 > 30);
+  bool bad = (sk > 2) | (sj > 2) | (sl > 1) | (i1 - i0 > 30);
   // Every lane inside (monotone up to rounding: checked).
   const __mmask16 out =
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(i, _mm512_set1_epi32(i0)), _mm512_set1_epi32(30)) |
-      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(k, _mm512_set1_epi32(k0)), _mm512_set1_epi32(1)) |
+      _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(k, _mm512_set1_epi32(k0)), _mm512_set1_epi32(sk)) |
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(l, _mm512_set1_epi32(l0)), _mm512_set1_epi32(sl)) |
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(j, _mm512_set1_epi32(j0)), _mm512_set1_epi32(sj));
   bad |= out != 0;
   // Stored: columns i0 .. i1 + 1 of offsets k0 .. k0 + 1 + sk, rows j0 .. j0 + 1 + sj of l0 .. l0 + 1 + sl
   // (the arrays are padded: k0 + 2 may be one past the last offset when not needed).
-  for (int a = 0; a < 3; ++a) {
+  const int na = sk == 2 ? 4 : 3;
+  for (int a = 0; a < na; ++a) {
     const int32_t kk = k0 + a, A = tb.colA[kk], N = tb.colN[kk];
     bad |= (a < 2 + sk) & ((i0 < A) | (i1 + 1 >= A + N));
     p->stride[a] = N;
@@ -264,27 +268,33 @@ DRRLAB_TGFAST_TARGET inline bool plan_block16(const Table& tb, __mmask16 m, __m5
   }
   if (bad) return false;
   // e = E[k][l] + i0 + colN[k] j0 (Table::E).
-  for (int a = 0; a < 3; ++a) {
+  for (int a = 0; a < na; ++a) {
     const int32_t* E = tb.E + static_cast<size_t>(k0 + a) * tb.E_pitch + l0;
     const int64_t add = int64_t{i0} + p->stride[a] * j0;
     for (int b = 0; b < 3; ++b) p->e[a][b] = E[b] + add;
   }
-  p->perm = _mm512_sub_epi16(iw2, _mm512_set1_epi16(static_cast<int16_t>(i0)));
+  p->rel = _mm512_sub_epi32(i, _mm512_set1_epi32(i0));
+  if (tb.type != 0) {
+    const __m256i iw = _mm512_cvtepi32_epi16(p->rel);
+    p->perm = _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
+  }
+  p->qk1 = _mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0));
+  p->qk2 = _mm512_mask_cmpeq_epi32_mask(m, k, _mm512_set1_epi32(k0 + 2));
+  p->ql = _mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0));
+  p->qj1 = _mm512_mask_cmpneq_epi32_mask(m, j, _mm512_set1_epi32(j0));
+  p->qj2 = _mm512_mask_cmpeq_epi32_mask(m, j, _mm512_set1_epi32(j0 + 2));
   auto words = [](__mmask16 q) { return static_cast<__mmask32>(q) | (static_cast<__mmask32>(q) << 16); };
-  p->mk = words(_mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0)));
-  p->ml = words(_mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0)));
-  p->mj1 = words(_mm512_mask_cmpneq_epi32_mask(m, j, _mm512_set1_epi32(j0)));
-  p->mj2 = words(_mm512_mask_cmpeq_epi32_mask(m, j, _mm512_set1_epi32(j0 + 2)));
-  p->shape = sj + 3 * sl;
+  p->mk1 = words(p->qk1), p->mk2 = words(p->qk2), p->ml = words(p->ql), p->mj1 = words(p->qj1), p->mj2 = words(p->qj2);
+  p->shape = sj + 3 * sl + (sk == 2 ? 6 : 0);
   return true;
 }
 
-// The words of a planned block of shape (SJ, SL) (as load_cells16 fills them).
-template <int SJ, int SL>
+// The words of a planned block of shape (SJ, SL, SK2: sk = 2) (as load_cells16 fills them).
+template <int SJ, int SL, int SK2>
 DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
-  constexpr int NL = 2 + SL, NR = 2 + SJ;
-  __m512i W[3][NL][NR];
-  for (int a = 0; a < 3; ++a)
+  constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
+  __m512i W[NK][NL][NR];
+  for (int a = 0; a < NK; ++a)
     for (int b = 0; b < NL; ++b) {
       for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, load32(tb, p.e[a][b] + r * p.stride[a]));
       // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
@@ -296,8 +306,8 @@ DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan&
     for (int dl = 0; dl < 2; ++dl)
       for (int r = 0; r < 2; ++r) {
         // The lane's window: W[dk + (k - k0)][dl + (l - l0)][r + (j - j0)].
-        __m512i y[2];
-        for (int a = 0; a < 2; ++a) {
+        __m512i y[2 + SK2];
+        for (int a = 0; a < 2 + SK2; ++a) {
           __m512i x[2];
           for (int b = 0; b <= SL; ++b) {
             x[b] = W[dk + a][dl + b][r];
@@ -307,18 +317,98 @@ DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan&
           if constexpr (SL) y[a] = _mm512_mask_mov_epi16(x[0], p.ml, x[1]);
           else y[a] = x[0];
         }
-        w[dk + 2 * dl][r] = _mm512_mask_mov_epi16(y[0], p.mk, y[1]);
+        __m512i z = _mm512_mask_mov_epi16(y[0], p.mk1, y[1]);
+        if constexpr (SK2) z = _mm512_mask_mov_epi16(z, p.mk2, y[2]);
+        w[dk + 2 * dl][r] = z;
       }
 }
 
 DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
   switch (p.shape) {
-    case 0: return fetch_block16<0, 0>(tb, p, w);
-    case 1: return fetch_block16<1, 0>(tb, p, w);
-    case 2: return fetch_block16<2, 0>(tb, p, w);
-    case 3: return fetch_block16<0, 1>(tb, p, w);
-    case 4: return fetch_block16<1, 1>(tb, p, w);
-    default: return fetch_block16<2, 1>(tb, p, w);
+    case 0: return fetch_block16<0, 0, 0>(tb, p, w);
+    case 1: return fetch_block16<1, 0, 0>(tb, p, w);
+    case 2: return fetch_block16<2, 0, 0>(tb, p, w);
+    case 3: return fetch_block16<0, 1, 0>(tb, p, w);
+    case 4: return fetch_block16<1, 1, 0>(tb, p, w);
+    case 5: return fetch_block16<2, 1, 0>(tb, p, w);
+    case 6: return fetch_block16<0, 0, 1>(tb, p, w);
+    case 7: return fetch_block16<1, 0, 1>(tb, p, w);
+    case 8: return fetch_block16<2, 0, 1>(tb, p, w);
+    case 9: return fetch_block16<0, 1, 1>(tb, p, w);
+    case 10: return fetch_block16<1, 1, 1>(tb, p, w);
+    default: return fetch_block16<2, 1, 1>(tb, p, w);
+  }
+}
+
+// 32 float32 values from element e, as two registers (the elements outside the table read as 0).
+DRRLAB_TGFAST_TARGET inline void load32f(const Table& tb, int64_t e, __m512* a, __m512* b) {
+  if (e >= 0 && e + 32 <= tb.count) {
+    *a = _mm512_loadu_ps(tb.v32 + e);
+    *b = _mm512_loadu_ps(tb.v32 + e + 16);
+    return;
+  }
+  const int64_t lo = std::max<int64_t>(0, -e), hi = std::min<int64_t>(32, tb.count - e);
+  uint32_t bits = 0;
+  for (int64_t q = lo; q < hi; ++q) bits |= 1u << q;
+  *a = _mm512_maskz_loadu_ps(static_cast<__mmask16>(bits & 0xFFFF), tb.v32 + e);
+  *b = _mm512_maskz_loadu_ps(static_cast<__mmask16>(bits >> 16), tb.v32 + e + 16);
+}
+
+// float32 tables: the values of a planned block of shape (SJ, SL, SK2), v[b][r][0] = (i, j + r) and
+// v[b][r][1] = (i + 1, j + r) of image b = dk + 2 dl for each lane.
+template <int SJ, int SL, int SK2>
+DRRLAB_TGFAST_TARGET inline void fetch_block32(const Table& tb, const BlockPlan& p, __m512 v[4][2][2]) {
+  constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
+  const __m512i rel1 = _mm512_add_epi32(p.rel, _mm512_set1_epi32(1));
+  __m512 W[NK][NL][NR][2];
+  for (int a = 0; a < NK; ++a)
+    for (int b = 0; b < NL; ++b) {
+      for (int r = 0; r < NR; ++r) {
+        __m512 x0, x1;
+        load32f(tb, p.e[a][b] + r * p.stride[a], &x0, &x1);
+        W[a][b][r][0] = _mm512_permutex2var_ps(x0, p.rel, x1);
+        W[a][b][r][1] = _mm512_permutex2var_ps(x0, rel1, x1);
+      }
+      const char* next = reinterpret_cast<const char*>(tb.v32 + p.e[a][b] + NR * p.stride[a]);
+      _mm_prefetch(next, _MM_HINT_T0);
+      _mm_prefetch(next + 64, _MM_HINT_T0);
+      _mm_prefetch(next + 124, _MM_HINT_T0);
+    }
+  for (int dk = 0; dk < 2; ++dk)
+    for (int dl = 0; dl < 2; ++dl)
+      for (int r = 0; r < 2; ++r)
+        for (int h = 0; h < 2; ++h) {
+          __m512 y[2 + SK2];
+          for (int a = 0; a < 2 + SK2; ++a) {
+            __m512 x[2];
+            for (int b = 0; b <= SL; ++b) {
+              x[b] = W[dk + a][dl + b][r][h];
+              if constexpr (SJ >= 1) x[b] = _mm512_mask_mov_ps(x[b], p.qj1, W[dk + a][dl + b][r + 1][h]);
+              if constexpr (SJ == 2) x[b] = _mm512_mask_mov_ps(x[b], p.qj2, W[dk + a][dl + b][r + 2][h]);
+            }
+            if constexpr (SL) y[a] = _mm512_mask_mov_ps(x[0], p.ql, x[1]);
+            else y[a] = x[0];
+          }
+          __m512 z = _mm512_mask_mov_ps(y[0], p.qk1, y[1]);
+          if constexpr (SK2) z = _mm512_mask_mov_ps(z, p.qk2, y[2]);
+          v[dk + 2 * dl][r][h] = z;
+        }
+}
+
+DRRLAB_TGFAST_TARGET inline void fetch_block32(const Table& tb, const BlockPlan& p, __m512 v[4][2][2]) {
+  switch (p.shape) {
+    case 0: return fetch_block32<0, 0, 0>(tb, p, v);
+    case 1: return fetch_block32<1, 0, 0>(tb, p, v);
+    case 2: return fetch_block32<2, 0, 0>(tb, p, v);
+    case 3: return fetch_block32<0, 1, 0>(tb, p, v);
+    case 4: return fetch_block32<1, 1, 0>(tb, p, v);
+    case 5: return fetch_block32<2, 1, 0>(tb, p, v);
+    case 6: return fetch_block32<0, 0, 1>(tb, p, v);
+    case 7: return fetch_block32<1, 0, 1>(tb, p, v);
+    case 8: return fetch_block32<2, 0, 1>(tb, p, v);
+    case 9: return fetch_block32<0, 1, 1>(tb, p, v);
+    case 10: return fetch_block32<1, 1, 1>(tb, p, v);
+    default: return fetch_block32<2, 1, 1>(tb, p, v);
   }
 }
 
@@ -452,12 +542,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
     for (int q = 0; q < nb; ++q) {
       const Front& F = fb[q];
       planned[q] = false;
-      if (is16 && F.m) {
-        const __m256i iw = _mm512_cvtepi32_epi16(F.i);
-        const __m512i iw2 =
-            _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
-        planned[q] = plan_block16(tb, F.m, F.i, F.j, F.k, F.l, iw2, &plan[q]);
-      }
+      if (F.m) planned[q] = plan_block(tb, F.m, F.i, F.j, F.k, F.l, &plan[q]);
     }
     // Pass 3.
     for (int q = 0; q < nb; ++q) {
@@ -472,13 +557,19 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       __m512i w[4][2];
       if (planned[q]) {
         ++counts->block;
-        fetch_block16(tb, plan[q], w);
         ok = m;
-        for (int b = 0; b < 4; ++b) {
-          __m512 v00, v10, v01, v11;
-          decode16(tb, w[b][0], &v00, &v10);
-          decode16(tb, w[b][1], &v01, &v11);
-          g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+        if (is16) {
+          fetch_block16(tb, plan[q], w);
+          for (int b = 0; b < 4; ++b) {
+            __m512 v00, v10, v01, v11;
+            decode16(tb, w[b][0], &v00, &v10);
+            decode16(tb, w[b][1], &v01, &v11);
+            g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+          }
+        } else {
+          __m512 v[4][2][2];
+          fetch_block32(tb, plan[q], v);
+          for (int b = 0; b < 4; ++b) g[b] = lerp(B, lerp(A, v[b][0][0], v[b][0][1]), lerp(A, v[b][1][0], v[b][1][1]));
         }
         U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
       } else if (m) {

@@ -20,14 +20,15 @@
 // A row is done in blocks of 16 pixels and three passes over up to 16 blocks (so that the out-of-order
 // core overlaps blocks rather than waiting on each block's long dependency chain): 1. the crossings,
 // grid coordinates and support-box decisions; 2. a plan per block; 3. the loads and interpolation.
-//   Block path (16-bit tables, the usual case): the crossings are monotone along a row (ratios of affine
-//   functions of the column), so the first and last lanes bound the block: when it spans at most two
+//   Block path (the usual case): the crossings are monotone along a row (ratios of affine
+//   functions of the column), so the first and last lanes bound the block: when it spans at most three
 //   offsets k, two l, three C0 rows and 31 columns, all stored, one 32-value window per C0 image
-//   (k0 .. k0 + 2, l0 .. l0 + 1 + sl) and row is loaded and word-permuted into the lanes' pairs, then
-//   blended by the lanes' (k - k0, l - l0, j - j0): no gathers and no per-lane index data (a plan is
+//   (k0 .. k0 + 2 or 3, l0 .. l0 + 1 + sl) and row is loaded and word-permuted into the lanes' pairs, then
+//   blended by the lanes' (k - k0, l - l0, j - j0) (float32 tables: two registers per window, permuted
+//   lane-wise): no gathers and no per-lane index data (a plan is
 //   the windows' addresses from a per-table (k, l) base table). Each pixel row prefetches the next C0
 //   row of its windows.
-//   General path (other blocks, float32 tables): per-lane index data (a 16-entry window permute when
+//   General path (other blocks): per-lane index data (a 16-entry window permute when
 //   the lanes' offsets span at most 15 entries, gathers otherwise), a per-lane validity test, then
 //   groups of lanes sharing (k, l, j) reading windows (16-bit values) or gathers (float32 values).
 //

@@ -131,9 +131,7 @@ TEST(TransgraphFast, MatchesTheFloat64PathForEveryValueType) {
     EXPECT_GT(worst.valid_both, worst.pixels / 2) << names[t];
     if (tgfast::available()) {
       EXPECT_GT(r32.fast_counts().block + r32.fast_counts().general, 0) << names[t];
-      if (t > 0) {
-        EXPECT_GT(r32.fast_counts().block, 0) << names[t];  // 16-bit tables: the block path
-      }
+      EXPECT_GT(r32.fast_counts().block, 0) << names[t];  // the block path serves most blocks
     }
   }
 }

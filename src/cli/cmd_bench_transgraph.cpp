@@ -149,6 +149,7 @@ struct Row {
   // render.precision "float32" (reference/transgraph_fast.h): U time, max |U32 - U64| / range of the
   // reference U over pixels valid in both, fraction of pixels whose valid differs.
   double f32_u_s = NAN, f32_err = NAN, f32_valid_diff = NAN;
+  double f32_block_share = NAN;  // blocks of 16 pixels the float32 kernel served by its block path
   double valid = NAN, valid_min = NAN, u_rms = NAN, u_max = NAN;
   std::vector<double> d_rms, d_max;
   bool built = false;
@@ -420,7 +421,13 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         time_loop(t_nu, naive, false, nu);
         time_loop(t_nd, naive, true, nd);
         time_loop(t_bu, blocked, false, bu);
+        const int64_t blocks0 = renderer32.fast_counts().block, general0 = renderer32.fast_counts().general;
         time_loop(t_u32, table, false, u32, &renderer32);
+        {
+          const double b = static_cast<double>(renderer32.fast_counts().block - blocks0),
+                       g = static_cast<double>(renderer32.fast_counts().general - general0);
+          r.f32_block_share = b + g > 0 ? b / (b + g) : NAN;
+        }
         // Checks and errors, per pose (deterministic renderers: the images the timed loops made).
         for (size_t k = 0; k < poses.size(); ++k) {
           (void)render(table, poses[k], false, u);
@@ -476,10 +483,11 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         std::fprintf(stderr,
                      "  %s %s %s: built in %.1f s, U %.2f ms (naive %.2f), U+d %.2f ms (naive %.2f), U rms "
                      "%.3g%%, worst dU rms %.3g%% of range, valid min %.4f; float32 U %.3f ms (%.1fx exact), "
-                     "max |U32 - U64| %.2g of range\n",
+                     "max |U32 - U64| %.2g of range, %.0f%% of its blocks by the block path\n",
                      c.name.c_str(), mult.label().c_str(), r.value_type.c_str(), r.build_s, 1e3 * r.tg_u_s,
                      1e3 * r.naive_u_s, 1e3 * r.tg_d_s, 1e3 * r.naive_d_s, 100 * r.u_rms,
-                     100 * r.worst_d_rms(), r.valid_min, 1e3 * r.f32_u_s, r.exact_s / r.f32_u_s, r.f32_err);
+                     100 * r.worst_d_rms(), r.valid_min, 1e3 * r.f32_u_s, r.exact_s / r.f32_u_s, r.f32_err,
+                     100 * r.f32_block_share);
         out.push_back(r);
       }
       return out;
@@ -569,7 +577,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     if (!f) fail(csv.string(), "cannot write the CSV");
     f << "ct,spacing_mult,value_type,ds_mm,dc_mm,samples,memory_mib,memory_untrimmed_mib,build_s,tg_U_s,"
          "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,float32_U_s,speedup32_vs_exact,"
-         "float32_max_diff_rel_range,float32_valid_diff_fraction,trilinear_U_s,"
+         "float32_max_diff_rel_range,float32_valid_diff_fraction,float32_block_path_share,trilinear_U_s,"
          "trilinear_U_deriv_s,exact_U_s,speedup_vs_exact,speedup_deriv_vs_trilinear,valid_fraction,"
          "valid_fraction_min,U_rms_rel_range,"
          "U_max_rel_range";
@@ -581,7 +589,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         << "," << r.samples << "," << num(r.mib) << "," << num(r.mib_untrimmed) << "," << num(r.build_s) << ","
         << num(r.tg_u_s) << "," << num(r.tg_d_s) << "," << num(r.naive_u_s) << "," << num(r.naive_d_s) << ","
         << num(r.blocked_u_s) << "," << num(r.f32_u_s) << "," << num(r.exact_s / r.f32_u_s) << ","
-        << num(r.f32_err) << "," << num(r.f32_valid_diff) << ","
+        << num(r.f32_err) << "," << num(r.f32_valid_diff) << "," << num(r.f32_block_share) << ","
         << num(r.tri_u_s) << "," << num(r.tri_d_s) << "," << num(r.exact_s) << ","
         << num(r.exact_s / r.tg_u_s) << "," << num(r.tri_d_s / r.tg_d_s) << "," << num(r.valid) << ","
         << num(r.valid_min) << "," << num(r.u_rms) << "," << num(r.u_max);
