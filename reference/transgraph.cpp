@@ -756,6 +756,29 @@ void index_offset_major(TransgraphTable& tb, const std::string& what) {
   tgfast::build_index(om);
 }
 
+void place_on_huge_pages(TransgraphTable& tb) {
+  if (tb.partial || tb.value_count <= 0) return;
+  const bool f32 = tb.value_type == TransgraphValueType::kFloat32;
+  const void* from = f32 ? static_cast<const void*>(tb.values) : static_cast<const void*>(tb.values16);
+  if (!from) return;
+  const size_t bytes = static_cast<size_t>(tb.value_count) * transgraph_value_bytes(tb.value_type);
+  constexpr size_t kHuge = size_t{2} << 20;
+  if (bytes < 4 * kHuge) return;
+  const size_t total = bytes + kHuge;
+  void* raw = ::mmap(nullptr, total, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+  if (raw == MAP_FAILED) return;
+  char* aligned = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(raw) + kHuge - 1) & ~(uintptr_t{kHuge} - 1));
+  (void)::madvise(aligned, (bytes + kHuge - 1) & ~(kHuge - 1), MADV_HUGEPAGE);  // before the first touch
+  std::memcpy(aligned, from, bytes);
+  tb.huge_values = std::shared_ptr<const void>(aligned, [raw, total](const void*) { ::munmap(raw, total); });
+  if (f32)
+    tb.values = reinterpret_cast<const float*>(aligned);
+  else
+    tb.values16 = reinterpret_cast<const uint16_t*>(aligned);
+  std::vector<float>().swap(tb.owned_values);
+  std::vector<uint16_t>().swap(tb.owned_values16);
+}
+
 int64_t transgraph_value_index(const TransgraphTable& tb, int32_t i, int32_t j, int64_t kk, int64_t ll) {
   const TransgraphSubArray& sa = tb.at(i, j);
   if (tb.layout == TransgraphLayout::kOffsetMajor) return tb.om.index(i, j, sa.k_lo + kk, sa.l_lo + ll);
@@ -789,6 +812,8 @@ TransgraphTable relayout_transgraph(const TransgraphTable& in, TransgraphLayout 
     }
   out.values = f32 ? out.owned_values.data() : nullptr;
   out.values16 = f32 ? nullptr : out.owned_values16.data();
+  out.huge_values.reset();
+  place_on_huge_pages(out);
   return out;
 }
 
@@ -799,7 +824,9 @@ TransgraphTable convert_transgraph_values(const TransgraphTable& in, TransgraphV
   out.owned_values16.clear();
   out.owned_values.assign(in.values, in.values + in.value_count);
   out.values = out.owned_values.data();
+  out.huge_values.reset();
   encode_transgraph_values(out, type);
+  place_on_huge_pages(out);
   return out;
 }
 
@@ -909,7 +936,10 @@ Transgraph build_transgraph(const Volume& mu, const std::vector<Imager>& imagers
     tg.tables.push_back(std::move(p.table));
     TransgraphTable& tb = tg.tables.back();
     tb.values = tb.owned_values.data();
-    if (!sharded) encode_transgraph_values(tb, type);
+    if (!sharded) {
+      encode_transgraph_values(tb, type);
+      place_on_huge_pages(tb);
+    }
   }
   bar.done();
   return tg;
@@ -1771,6 +1801,13 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
         tb.values = reinterpret_cast<const float*>(base + off);
       else
         tb.values16 = reinterpret_cast<const uint16_t*>(base + off);
+      place_on_huge_pages(tb);
+      if (tb.huge_values) {  // the mapping's copy of the values leaves this process's resident set
+        const uintptr_t page = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
+        const uintptr_t lo = (reinterpret_cast<uintptr_t>(base + off) + page - 1) & ~(page - 1);
+        const uintptr_t hi = reinterpret_cast<uintptr_t>(base + off + value_bytes) & ~(page - 1);
+        if (hi > lo) (void)::madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_DONTNEED);
+      }
       off = (off + value_bytes + 7) / 8 * 8;
       tg.tables.push_back(std::move(tb));
     }

@@ -258,6 +258,8 @@ struct TransgraphTable {
   const float* values = nullptr;             // float32: owned_values.data() or a file mapping
   std::vector<uint16_t> owned_values16;      // float16 / quantised16 values when built in memory
   const uint16_t* values16 = nullptr;        // float16 / quantised16: owned_values16.data() or a mapping
+  // Values moved to memory on 2 MiB pages (place_on_huge_pages); values / values16 point into it.
+  std::shared_ptr<const void> huge_values;
   int64_t value_count = 0;
   // A shard build's slice (Transgraph::shard_count > 0): only the C0 rows [row_lo, row_hi) are
   // filled, and `values` holds the full table's values [value_lo, value_hi) (value_count and the
@@ -279,6 +281,15 @@ struct TransgraphTable {
   // Length (mm) of the segment a -> b (TG) inside the box (-L_pad, n - 1 + L_pad) (header "Path length").
   double path_length_mm(const Eigen::Vector3d& a_tg, const Eigen::Vector3d& b_tg) const;
 };
+
+// Moves a complete table's values (of at least 8 MiB) into anonymous memory asked to be backed by 2 MiB
+// pages (madvise MADV_HUGEPAGE; the kernel's transparent huge pages in "madvise" or "always" mode), freeing
+// the owned copies: a render touches a few MiB spread over the whole table, and with 4 KiB pages its
+// lookups miss the TLB (measured: 20 % to 25 % of the float32 lookup's time on a 111 MiB table). Called
+// by the builder, by read_transgraph (a copy of the file mapping: + ~0.03 s per 100 MB) and by
+// relayout_transgraph / convert_transgraph_values. Without huge pages (or if mmap fails) it keeps
+// the values where they are.
+void place_on_huge_pages(TransgraphTable& tb);
 
 // Builds tb.om from the sub-array records; throws (naming `what`) when they are not separable
 // into per-column (k) and per-row (l) ranges or a range's samples are not contiguous.
