@@ -609,6 +609,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
                                                         : "phantom";
     Series mu_{tag + " U", {}, {}, {}, true}, md{tag + " worst dU/d*", {}, {}, {}, true};
     Series tu{tag + " U", {}, {}, {}, true}, td{tag + " worst dU/d*", {}, {}, {}, true};
+    Series t32{tag + " U (f32)", {}, {}, {}, true};
     for (const auto& r : rows) {
       if (r.ct != ct || !r.built) continue;
       const std::string label = r.mult.label() + (r.value_type == "float32" ? "" : " " + r.value_type);
@@ -616,10 +617,13 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
       md.x.push_back(r.mib), md.y.push_back(r.worst_d_rms()), md.point_labels.push_back(label);
       tu.x.push_back(1e3 * r.tg_u_s), tu.y.push_back(r.u_rms), tu.point_labels.push_back(label);
       td.x.push_back(1e3 * r.tg_d_s), td.y.push_back(r.worst_d_rms()), td.point_labels.push_back(label);
+      if (std::isfinite(r.f32_u_s))  // its U error: the float64 lookup's plus at most f32err
+        t32.x.push_back(1e3 * r.f32_u_s), t32.y.push_back(r.u_rms + r.f32_err), t32.point_labels.push_back(label);
     }
     if (mu_.x.empty()) continue;
     vs_mem.push_back(mu_), vs_mem.push_back(md);
     vs_time.push_back(tu), vs_time.push_back(td);
+    if (!t32.x.empty()) vs_time.push_back(t32);
   }
   const std::string what = "Transgraph, AP " + std::to_string(opt.size) + "x" + std::to_string(opt.size) +
                            ", " + std::to_string(opt.poses) + " poses over +-" + fmt("%g", opt.range_mm) +
