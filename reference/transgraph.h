@@ -78,7 +78,9 @@
 //   cell): then valid = 1 and U = f, else valid = 0 and U = 0 (never silently wrong). Derivatives:
 //   dU/dgamma_n = grad_(s,t,u,v) f . d(s,t,u,v)/dgamma_n, the latter from the TG endpoints' derivatives
 //   R_tg_ct (dR[n] (p_w - c) + dt[n]) (pose_jacobian, eq. 2.8-2.12; the seed's eq. 3.44-3.48 for the
-//   quaternion) through eq. 3.33-3.37. Channels: U (want_U), L (want_L, Transgraphs built with
+//   quaternion) through eq. 3.33-3.37. render.precision "float32" computes U and valid in float32 by the
+//   AVX-512 kernel of reference/transgraph_fast.h (same semantics; pixels it cannot decide safely in
+//   float are computed by this float64 code). Channels: U (want_U), L (want_L, Transgraphs built with
 //   transgraph.path_length only), dU/d<parameter> (derivatives), valid. TBB tiles, one task per pixel, no
 //   shared accumulator: deterministic.
 //

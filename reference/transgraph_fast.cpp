@@ -218,7 +218,7 @@ DRRLAB_TGFAST_TARGET inline void load_cells16(const Table& tb, __mmask16 ok, con
 // (j0 .. j0 + 1 + sj) serves all lanes (18 to 48 loads and word permutes, and blends by the lanes'
 // k - k0, l - l0, j - j0), with no per-lane index data. For sk <= 1 the k extent is 3 images (a window
 // that sk = 0 does not need is loaded and not used); the (sj, sl, sk == 2) shape is a template argument
-// of fetch_block16: no data-dependent branch inside a block.
+// of the fetch (fetch_block): no data-dependent branch inside a block.
 struct BlockPlan {
   __m512i perm;        // words i - i0 (low half) and i + 1 - i0 (high half)
   int64_t e[4][3];     // element of value (i0, j0) of image (k0 + a, l0 + b)
@@ -289,56 +289,78 @@ DRRLAB_TGFAST_TARGET inline bool plan_block(const Table& tb, __mmask16 m, __m512
   return true;
 }
 
-// The words of a planned block of shape (SJ, SL, SK2: sk = 2) (as load_cells16 fills them).
-template <int SJ, int SL, int SK2>
-DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
-  constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
-  __m512i W[NK][NL][NR];
-  for (int a = 0; a < NK; ++a)
-    for (int b = 0; b < NL; ++b) {
-      for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, load32(tb, p.e[a][b] + r * p.stride[a]));
-      // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
-      const char* next = reinterpret_cast<const char*>(tb.v16 + p.e[a][b] + NR * p.stride[a]);
-      _mm_prefetch(next, _MM_HINT_T0);
-      _mm_prefetch(next + 62, _MM_HINT_T0);
+// Masked moves of words (16-bit windows, lane masks on both word halves) and of floats.
+struct Words {
+  using V = __m512i;
+  using M = __mmask32;
+  DRRLAB_TGFAST_TARGET static V blend(V a, M m, V b) { return _mm512_mask_mov_epi16(a, m, b); }
+  static M k1(const BlockPlan& p) { return p.mk1; }
+  static M k2(const BlockPlan& p) { return p.mk2; }
+  static M l1(const BlockPlan& p) { return p.ml; }
+  static M j1(const BlockPlan& p) { return p.mj1; }
+  static M j2(const BlockPlan& p) { return p.mj2; }
+};
+struct Floats {
+  using V = __m512;
+  using M = __mmask16;
+  DRRLAB_TGFAST_TARGET static V blend(V a, M m, V b) { return _mm512_mask_mov_ps(a, m, b); }
+  static M k1(const BlockPlan& p) { return p.qk1; }
+  static M k2(const BlockPlan& p) { return p.qk2; }
+  static M l1(const BlockPlan& p) { return p.ql; }
+  static M j1(const BlockPlan& p) { return p.qj1; }
+  static M j2(const BlockPlan& p) { return p.qj2; }
+};
+
+// Window (a, b, c) of an array W[a][b][c] of nl x nr of T::V.
+template <class T>
+struct WindowAt {
+  const typename T::V* w;
+  int nl, nr;
+  DRRLAB_TGFAST_TARGET typename T::V operator()(int a, int b, int c) const { return w[(a * nl + b) * nr + c]; }
+};
+
+// Each lane's window for corner (dk, dl) and row r: W(dk + (k - k0), dl + (l - l0), r + (j - j0)),
+// blended from the windows W(a, b, c) (at(a, b, c) returns it) by the plan's lane masks.
+template <int SJ, int SL, int SK2, class T, class At>
+DRRLAB_TGFAST_TARGET inline typename T::V select_window(const BlockPlan& p, const At& at, int dk, int dl, int r) {
+  typename T::V y[2 + SK2];
+  for (int a = 0; a < 2 + SK2; ++a) {
+    typename T::V x[2];
+    for (int b = 0; b <= SL; ++b) {
+      x[b] = at(dk + a, dl + b, r);
+      if constexpr (SJ >= 1) x[b] = T::blend(x[b], T::j1(p), at(dk + a, dl + b, r + 1));
+      if constexpr (SJ == 2) x[b] = T::blend(x[b], T::j2(p), at(dk + a, dl + b, r + 2));
     }
-  for (int dk = 0; dk < 2; ++dk)
-    for (int dl = 0; dl < 2; ++dl)
-      for (int r = 0; r < 2; ++r) {
-        // The lane's window: W[dk + (k - k0)][dl + (l - l0)][r + (j - j0)].
-        __m512i y[2 + SK2];
-        for (int a = 0; a < 2 + SK2; ++a) {
-          __m512i x[2];
-          for (int b = 0; b <= SL; ++b) {
-            x[b] = W[dk + a][dl + b][r];
-            if constexpr (SJ >= 1) x[b] = _mm512_mask_mov_epi16(x[b], p.mj1, W[dk + a][dl + b][r + 1]);
-            if constexpr (SJ == 2) x[b] = _mm512_mask_mov_epi16(x[b], p.mj2, W[dk + a][dl + b][r + 2]);
-          }
-          if constexpr (SL) y[a] = _mm512_mask_mov_epi16(x[0], p.ml, x[1]);
-          else y[a] = x[0];
-        }
-        __m512i z = _mm512_mask_mov_epi16(y[0], p.mk1, y[1]);
-        if constexpr (SK2) z = _mm512_mask_mov_epi16(z, p.mk2, y[2]);
-        w[dk + 2 * dl][r] = z;
-      }
+    if constexpr (SL)
+      y[a] = T::blend(x[0], T::l1(p), x[1]);
+    else
+      y[a] = x[0];
+  }
+  typename T::V z = T::blend(y[0], T::k1(p), y[1]);
+  if constexpr (SK2) z = T::blend(z, T::k2(p), y[2]);
+  return z;
 }
 
-DRRLAB_TGFAST_TARGET inline void fetch_block16(const Table& tb, const BlockPlan& p, __m512i w[4][2]) {
-  switch (p.shape) {
-    case 0: return fetch_block16<0, 0, 0>(tb, p, w);
-    case 1: return fetch_block16<1, 0, 0>(tb, p, w);
-    case 2: return fetch_block16<2, 0, 0>(tb, p, w);
-    case 3: return fetch_block16<0, 1, 0>(tb, p, w);
-    case 4: return fetch_block16<1, 1, 0>(tb, p, w);
-    case 5: return fetch_block16<2, 1, 0>(tb, p, w);
-    case 6: return fetch_block16<0, 0, 1>(tb, p, w);
-    case 7: return fetch_block16<1, 0, 1>(tb, p, w);
-    case 8: return fetch_block16<2, 0, 1>(tb, p, w);
-    case 9: return fetch_block16<0, 1, 1>(tb, p, w);
-    case 10: return fetch_block16<1, 1, 1>(tb, p, w);
-    default: return fetch_block16<2, 1, 1>(tb, p, w);
+// 16-bit tables: the words of a planned block of shape (SJ, SL, SK2: sk = 2), as load_cells16 fills them.
+struct Fetch16 {
+  template <int SJ, int SL, int SK2>
+  DRRLAB_TGFAST_TARGET static void run(const Table& tb, const BlockPlan& p, __m512i (*w)[2]) {
+    constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
+    __m512i W[NK][NL][NR];
+    for (int a = 0; a < NK; ++a)
+      for (int b = 0; b < NL; ++b) {
+        for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, load32(tb, p.e[a][b] + r * p.stride[a]));
+        // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
+        const char* next = reinterpret_cast<const char*>(tb.v16 + p.e[a][b] + NR * p.stride[a]);
+        _mm_prefetch(next, _MM_HINT_T0);
+        _mm_prefetch(next + 62, _MM_HINT_T0);
+      }
+    const WindowAt<Words> at{&W[0][0][0], NL, NR};
+    for (int dk = 0; dk < 2; ++dk)
+      for (int dl = 0; dl < 2; ++dl)
+        for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<SJ, SL, SK2, Words>(p, at, dk, dl, r);
   }
-}
+};
 
 // 32 float32 values from element e, as two registers (the elements outside the table read as 0).
 DRRLAB_TGFAST_TARGET inline void load32f(const Table& tb, int64_t e, __m512* a, __m512* b) {
@@ -354,61 +376,52 @@ DRRLAB_TGFAST_TARGET inline void load32f(const Table& tb, int64_t e, __m512* a, 
   *b = _mm512_maskz_loadu_ps(static_cast<__mmask16>(bits >> 16), tb.v32 + e + 16);
 }
 
-// float32 tables: the values of a planned block of shape (SJ, SL, SK2), v[b][r][0] = (i, j + r) and
-// v[b][r][1] = (i + 1, j + r) of image b = dk + 2 dl for each lane.
-template <int SJ, int SL, int SK2>
-DRRLAB_TGFAST_TARGET inline void fetch_block32(const Table& tb, const BlockPlan& p, __m512 v[4][2][2]) {
-  constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
-  const __m512i rel1 = _mm512_add_epi32(p.rel, _mm512_set1_epi32(1));
-  __m512 W[NK][NL][NR][2];
-  for (int a = 0; a < NK; ++a)
-    for (int b = 0; b < NL; ++b) {
-      for (int r = 0; r < NR; ++r) {
-        __m512 x0, x1;
-        load32f(tb, p.e[a][b] + r * p.stride[a], &x0, &x1);
-        W[a][b][r][0] = _mm512_permutex2var_ps(x0, p.rel, x1);
-        W[a][b][r][1] = _mm512_permutex2var_ps(x0, rel1, x1);
-      }
-      const char* next = reinterpret_cast<const char*>(tb.v32 + p.e[a][b] + NR * p.stride[a]);
-      _mm_prefetch(next, _MM_HINT_T0);
-      _mm_prefetch(next + 64, _MM_HINT_T0);
-      _mm_prefetch(next + 124, _MM_HINT_T0);
-    }
-  for (int dk = 0; dk < 2; ++dk)
-    for (int dl = 0; dl < 2; ++dl)
-      for (int r = 0; r < 2; ++r)
-        for (int h = 0; h < 2; ++h) {
-          __m512 y[2 + SK2];
-          for (int a = 0; a < 2 + SK2; ++a) {
-            __m512 x[2];
-            for (int b = 0; b <= SL; ++b) {
-              x[b] = W[dk + a][dl + b][r][h];
-              if constexpr (SJ >= 1) x[b] = _mm512_mask_mov_ps(x[b], p.qj1, W[dk + a][dl + b][r + 1][h]);
-              if constexpr (SJ == 2) x[b] = _mm512_mask_mov_ps(x[b], p.qj2, W[dk + a][dl + b][r + 2][h]);
-            }
-            if constexpr (SL) y[a] = _mm512_mask_mov_ps(x[0], p.ql, x[1]);
-            else y[a] = x[0];
-          }
-          __m512 z = _mm512_mask_mov_ps(y[0], p.qk1, y[1]);
-          if constexpr (SK2) z = _mm512_mask_mov_ps(z, p.qk2, y[2]);
-          v[dk + 2 * dl][r][h] = z;
+// float32 tables: the values of a planned block, v[b][r][0] = (i, j + r) and v[b][r][1] = (i + 1, j + r)
+// of image b = dk + 2 dl for each lane.
+struct Fetch32 {
+  template <int SJ, int SL, int SK2>
+  DRRLAB_TGFAST_TARGET static void run(const Table& tb, const BlockPlan& p, __m512 (*v)[2][2]) {
+    constexpr int NK = 3 + SK2, NL = 2 + SL, NR = 2 + SJ;
+    const __m512i rel1 = _mm512_add_epi32(p.rel, _mm512_set1_epi32(1));
+    __m512 W[2][NK][NL][NR];
+    for (int a = 0; a < NK; ++a)
+      for (int b = 0; b < NL; ++b) {
+        for (int r = 0; r < NR; ++r) {
+          __m512 x0, x1;
+          load32f(tb, p.e[a][b] + r * p.stride[a], &x0, &x1);
+          W[0][a][b][r] = _mm512_permutex2var_ps(x0, p.rel, x1);
+          W[1][a][b][r] = _mm512_permutex2var_ps(x0, rel1, x1);
         }
-}
+        const char* next = reinterpret_cast<const char*>(tb.v32 + p.e[a][b] + NR * p.stride[a]);
+        _mm_prefetch(next, _MM_HINT_T0);
+        _mm_prefetch(next + 64, _MM_HINT_T0);
+        _mm_prefetch(next + 124, _MM_HINT_T0);
+      }
+    for (int h = 0; h < 2; ++h) {
+      const WindowAt<Floats> at{&W[h][0][0][0], NL, NR};
+      for (int dk = 0; dk < 2; ++dk)
+        for (int dl = 0; dl < 2; ++dl)
+          for (int r = 0; r < 2; ++r) v[dk + 2 * dl][r][h] = select_window<SJ, SL, SK2, Floats>(p, at, dk, dl, r);
+    }
+  }
+};
 
-DRRLAB_TGFAST_TARGET inline void fetch_block32(const Table& tb, const BlockPlan& p, __m512 v[4][2][2]) {
+// F::run<SJ, SL, SK2>(tb, p, out) for the plan's shape.
+template <class F, class Out>
+DRRLAB_TGFAST_TARGET inline void fetch_block(const Table& tb, const BlockPlan& p, Out out) {
   switch (p.shape) {
-    case 0: return fetch_block32<0, 0, 0>(tb, p, v);
-    case 1: return fetch_block32<1, 0, 0>(tb, p, v);
-    case 2: return fetch_block32<2, 0, 0>(tb, p, v);
-    case 3: return fetch_block32<0, 1, 0>(tb, p, v);
-    case 4: return fetch_block32<1, 1, 0>(tb, p, v);
-    case 5: return fetch_block32<2, 1, 0>(tb, p, v);
-    case 6: return fetch_block32<0, 0, 1>(tb, p, v);
-    case 7: return fetch_block32<1, 0, 1>(tb, p, v);
-    case 8: return fetch_block32<2, 0, 1>(tb, p, v);
-    case 9: return fetch_block32<0, 1, 1>(tb, p, v);
-    case 10: return fetch_block32<1, 1, 1>(tb, p, v);
-    default: return fetch_block32<2, 1, 1>(tb, p, v);
+    case 0: return F::template run<0, 0, 0>(tb, p, out);
+    case 1: return F::template run<1, 0, 0>(tb, p, out);
+    case 2: return F::template run<2, 0, 0>(tb, p, out);
+    case 3: return F::template run<0, 1, 0>(tb, p, out);
+    case 4: return F::template run<1, 1, 0>(tb, p, out);
+    case 5: return F::template run<2, 1, 0>(tb, p, out);
+    case 6: return F::template run<0, 0, 1>(tb, p, out);
+    case 7: return F::template run<1, 0, 1>(tb, p, out);
+    case 8: return F::template run<2, 0, 1>(tb, p, out);
+    case 9: return F::template run<0, 1, 1>(tb, p, out);
+    case 10: return F::template run<1, 1, 1>(tb, p, out);
+    default: return F::template run<2, 1, 1>(tb, p, out);
   }
 }
 
@@ -559,7 +572,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
         ++counts->block;
         ok = m;
         if (is16) {
-          fetch_block16(tb, plan[q], w);
+          fetch_block<Fetch16>(tb, plan[q], w);
           for (int b = 0; b < 4; ++b) {
             __m512 v00, v10, v01, v11;
             decode16(tb, w[b][0], &v00, &v10);
@@ -568,7 +581,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
           }
         } else {
           __m512 v[4][2][2];
-          fetch_block32(tb, plan[q], v);
+          fetch_block<Fetch32>(tb, plan[q], v);
           for (int b = 0; b < 4; ++b) g[b] = lerp(B, lerp(A, v[b][0][0], v[b][0][1]), lerp(A, v[b][1][0], v[b][1][1]));
         }
         U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
