@@ -1034,6 +1034,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
     frame.Ka = static_cast<float>(tb.z_t_mm * inv_dc);
     frame.Ck = static_cast<float>(-tb.om.k_min);
     frame.Cl = static_cast<float>(-tb.om.l_min);
+    frame.parallel_limit = kParallelLimit;
   }
 
   // Templated on the value type and layout (with_table): no per-sample branch on them.

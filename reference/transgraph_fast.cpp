@@ -107,14 +107,16 @@ bool available() {
 
 namespace {
 
-// Lane `lane` of v (a permute, not a store and reload: a wide store does not forward to narrow loads).
-DRRLAB_TGFAST_TARGET inline int32_t lane_of(__m512i v, int lane) {
-  return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(_mm512_set1_epi32(lane), v)));
+// The lane of v that the broadcast index `lane` names (a permute, not a store and reload: a wide store
+// does not forward to narrow loads).
+DRRLAB_TGFAST_TARGET inline int32_t lane_of(__m512i v, __m512i lane) {
+  return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(lane, v)));
 }
 
-// The lane of v that the broadcast index `lane` names.
-DRRLAB_TGFAST_TARGET inline int32_t lane_of_v(__m512i v, __m512i lane) {
-  return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_permutexvar_epi32(lane, v)));
+// The words x (low half) and x + 1 (high half) of 16 lanes (x < 32767): permute indices of pairs.
+DRRLAB_TGFAST_TARGET inline __m512i word_pairs(__m512i x) {
+  const __m256i w = _mm512_cvtepi32_epi16(x);
+  return _mm512_inserti64x4(_mm512_castsi256_si512(w), _mm256_add_epi16(w, _mm256_set1_epi16(1)), 1);
 }
 
 // The 16 entries of `table` at k (per lane) and k + 1: a window permute when the lanes' k span
@@ -133,7 +135,8 @@ struct PairLookup {
 DRRLAB_TGFAST_TARGET inline PairLookup pair_lookup(__m512i k, __mmask16 m) {
   PairLookup p;
   p.m = m;
-  const int32_t a = lane_of(k, __builtin_ctz(m)), b = lane_of(k, 31 - __builtin_clz(m));
+  const int32_t a = lane_of(k, _mm512_set1_epi32(__builtin_ctz(m)));
+  const int32_t b = lane_of(k, _mm512_set1_epi32(31 - __builtin_clz(m)));
   const int32_t kmin = std::min(a, b);
   p.w = kmin;
   p.rel0 = _mm512_sub_epi32(k, _mm512_set1_epi32(kmin));
@@ -198,7 +201,7 @@ DRRLAB_TGFAST_TARGET inline void load_cells16(const Table& tb, __mmask16 ok, con
     g = _mm256_mask_cmple_epu16_mask(g, _mm512_castsi512_si256(perm), _mm256_set1_epi16(30));
     const __mmask32 g32 = static_cast<__mmask32>(g) | (static_cast<__mmask32>(g) << 16);
     for (int b = 0; b < 4; ++b) {
-      const int64_t e0 = int64_t{lane_of_v(rb[b], lane)} + start, stride = lane_of_v(cn[b & 1], lane);
+      const int64_t e0 = int64_t{lane_of(rb[b], lane)} + start, stride = lane_of(cn[b & 1], lane);
       w[b][0] = _mm512_mask_mov_epi16(w[b][0], g32, _mm512_permutexvar_epi16(perm, load32(tb, e0)));
       w[b][1] = _mm512_mask_mov_epi16(w[b][1], g32, _mm512_permutexvar_epi16(perm, load32(tb, e0 + stride)));
       // The next pixel row reads about one C0 row further: fetch row j + 2 of this window now (a
@@ -274,10 +277,7 @@ DRRLAB_TGFAST_TARGET inline bool plan_block(const Table& tb, __mmask16 m, __m512
     for (int b = 0; b < 3; ++b) p->e[a][b] = E[b] + add;
   }
   p->rel = _mm512_sub_epi32(i, _mm512_set1_epi32(i0));
-  if (tb.type != 0) {
-    const __m256i iw = _mm512_cvtepi32_epi16(p->rel);
-    p->perm = _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
-  }
+  if (tb.type != 0) p->perm = word_pairs(p->rel);
   p->qk1 = _mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0));
   p->qk2 = _mm512_mask_cmpeq_epi32_mask(m, k, _mm512_set1_epi32(k0 + 2));
   p->ql = _mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0));
@@ -429,6 +429,16 @@ DRRLAB_TGFAST_TARGET inline __m512 lerp(__m512 f, __m512 a, __m512 b) {
   return _mm512_fmadd_ps(f, _mm512_sub_ps(b, a), a);
 }
 
+// 16-bit tables: g[b] = the bilinear interpolation over C0 (eq. 3.11-3.12) of image b's words w[b].
+DRRLAB_TGFAST_TARGET inline void c0_lerp16(const Table& tb, const __m512i (*w)[2], __m512 A, __m512 B, __m512* g) {
+  for (int b = 0; b < 4; ++b) {
+    __m512 v00, v10, v01, v11;
+    decode16(tb, w[b][0], &v00, &v10);
+    decode16(tb, w[b][1], &v01, &v11);
+    g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
+  }
+}
+
 DRRLAB_TGFAST_TARGET inline void store_row(double* dst, int c, __mmask16 lanes, __m512 v) {
   _mm512_mask_storeu_pd(dst + c, static_cast<__mmask8>(lanes & 0xFF), _mm512_cvtps_pd(_mm512_castps512_ps256(v)));
   _mm512_mask_storeu_pd(dst + c + 8, static_cast<__mmask8>(lanes >> 8),
@@ -466,8 +476,9 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
   const float e = 2e-5f;
   const __m512 ve = _mm512_set1_ps(e), vme = _mm512_set1_ps(-e), v1pe = _mm512_set1_ps(1 + e),
                v1me = _mm512_set1_ps(1 - e);
-  // |dz| >= 1e-6 |d| of the float64 path, decided with a 1 % margin on dz^2 / |d|^2.
-  const __m512 par_hi = _mm512_set1_ps(1.01e-12f), par_lo = _mm512_set1_ps(0.99e-12f);
+  // |dz| >= parallel_limit |d| of the float64 path, decided with a 1 % margin on dz^2 / |d|^2.
+  const float lim2 = static_cast<float>(fr.parallel_limit * fr.parallel_limit);
+  const __m512 par_hi = _mm512_set1_ps(1.01f * lim2), par_lo = _mm512_set1_ps(0.99f * lim2);
   const __m512 fmax = _mm512_set1_ps(std::numeric_limits<float>::max());
   int nfb = 0;
   // Three passes over the row's blocks of 16 pixels (at most kMaxBlocks at a time), so that the out-of-order
@@ -573,12 +584,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
         ok = m;
         if (is16) {
           fetch_block<Fetch16>(tb, plan[q], w);
-          for (int b = 0; b < 4; ++b) {
-            __m512 v00, v10, v01, v11;
-            decode16(tb, w[b][0], &v00, &v10);
-            decode16(tb, w[b][1], &v01, &v11);
-            g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
-          }
+          c0_lerp16(tb, w, A, B, g);
         } else {
           __m512 v[4][2][2];
           fetch_block<Fetch32>(tb, plan[q], v);
@@ -587,11 +593,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
         U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
       } else if (m) {
         ++counts->general;
-        __m512i iw2 = _mm512_setzero_si512();
-        if (is16) {
-          const __m256i iw = _mm512_cvtepi32_epi16(i);
-          iw2 = _mm512_inserti64x4(_mm512_castsi256_si512(iw), _mm256_add_epi16(iw, _mm256_set1_epi16(1)), 1);
-        }
+        const __m512i iw2 = is16 ? word_pairs(i) : _mm512_setzero_si512();
         // General case: per-lane index data and validity, then groups of lanes (16-bit) or gathers.
         const PairLookup pk = pair_lookup(k, m), pl = pair_lookup(l, m);
         __m512i cA[2], cN[2], cM[2], cP[2], rA[2], rN[2], rM[2], rP[2];
@@ -619,12 +621,7 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
           }
           if (is16) {
             load_cells16(tb, ok, rb, cN, i, k, l, j, iw2, w);
-            for (int b = 0; b < 4; ++b) {
-              __m512 v00, v10, v01, v11;
-              decode16(tb, w[b][0], &v00, &v10);
-              decode16(tb, w[b][1], &v01, &v11);
-              g[b] = lerp(B, lerp(A, v00, v10), lerp(A, v01, v11));
-            }
+            c0_lerp16(tb, w, A, B, g);
           } else {
             const __m512i one_i = _mm512_set1_epi32(1);
             for (int b = 0; b < 4; ++b) {

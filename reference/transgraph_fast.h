@@ -76,6 +76,7 @@ struct Frame {
   float Xu[3];
   float box_lo[3], box_hi[3];  // -1 - xs, n - xs per axis
   float Cs, Ct, Ks, Ka, Ck, Cl;  // fs = Cs + Ks rx, ft = Ct + Ks ry, fk = Ck + Ka rx, fl = Cl + Ka ry
+  double parallel_limit;         // the float64 code's |dz| / |d| below which a line is not representable
 };
 
 // True on CPUs with AVX-512 F/BW/VL/DQ and F16C (and on builds for x86-64).

@@ -64,6 +64,27 @@ void write_text(const std::filesystem::path& path, const std::string& text) {
   out << text;
 }
 
+EllipsoidPhantom transgraph_test_phantom() {
+  using Eigen::Vector3d;
+  return EllipsoidPhantom({{Vector3d(0, 0, 0), Vector3d(60, 50, 65), Vector3d(0, 0, 0), 0.02},
+                           {Vector3d(15, -10, 5), Vector3d(20, 15, 25), Vector3d(10, 20, 30), 0.015},
+                           {Vector3d(-20, 15, -10), Vector3d(12, 18, 10), Vector3d(-15, 5, 40), -0.01}},
+                          "test phantom");
+}
+
+Imager transgraph_test_imager(int cols, int rows, double spacing_mm) {
+  Imager imager;
+  imager.name = "ap";
+  imager.source_w_mm = Eigen::Vector3d(0, 0, -1000);
+  imager.center_w_mm = Eigen::Vector3d(0, 0, 500);
+  imager.u_w = Eigen::Vector3d::UnitX();
+  imager.v_w = Eigen::Vector3d::UnitY();
+  imager.cols = cols;
+  imager.rows = rows;
+  imager.du_mm = imager.dv_mm = spacing_mm;
+  return imager;
+}
+
 std::string read_text(const std::filesystem::path& path) {
   std::ifstream in(path, std::ios::binary);
   std::stringstream ss;

@@ -8,6 +8,7 @@
 #include <string>
 
 #include "reference/phantom.h"
+#include "src/imaging_model.h"
 
 namespace drrlab::test {
 
@@ -56,5 +57,10 @@ inline Ellipsoid make(const Eigen::Vector3d& c, const Eigen::Vector3d& semi, dou
   return e;
 }
 std::string read_text(const std::filesystem::path& path);
+
+// The three-ellipsoid phantom of the Transgraph tests (one overlapping, one negative density).
+EllipsoidPhantom transgraph_test_phantom();
+// The Transgraph tests' AP imager: source (0, 0, -1000), detector centre (0, 0, 500), u = x, v = y.
+Imager transgraph_test_imager(int cols, int rows, double spacing_mm);
 
 }  // namespace drrlab::test

@@ -37,19 +37,9 @@ struct FastFixture {
     return f;
   }
   FastFixture() {
-    const EllipsoidPhantom phantom({{Vec3(0, 0, 0), Vec3(60, 50, 65), Vec3(0, 0, 0), 0.02},
-                                    {Vec3(15, -10, 5), Vec3(20, 15, 25), Vec3(10, 20, 30), 0.015},
-                                    {Vec3(-20, 15, -10), Vec3(12, 18, 10), Vec3(-15, 5, 40), -0.01}},
-                                   "fast test phantom");
-    mu = voxelize(phantom, {40, 36, 44}, Vec3(-75, -70, -80), Vec3(75, 70, 80), 2);
-    imager.name = "ap";
-    imager.source_w_mm = Vec3(0, 0, -1000);
-    imager.center_w_mm = Vec3(0, 0, 500);
-    imager.u_w = Vec3::UnitX();
-    imager.v_w = Vec3::UnitY();
-    imager.cols = 101;  // odd: column 50 is exactly on the central ray (axis-parallel in x)
-    imager.rows = 77;
-    imager.du_mm = imager.dv_mm = 3.0;
+    mu = voxelize(test::transgraph_test_phantom(), {40, 36, 44}, Vec3(-75, -70, -80), Vec3(75, 70, 80), 2);
+    // 101 columns (odd): column 50 is exactly on the central ray (axis-parallel in x).
+    imager = test::transgraph_test_imager(101, 77, 3.0);
     settings.pose_range = {{-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}};
     settings.value_type = "float32";
     TransgraphBuildOptions opt;

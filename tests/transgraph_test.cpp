@@ -165,18 +165,8 @@ struct Fixture {
     return f;
   }
   Fixture() {
-    const EllipsoidPhantom phantom({{Vec3(0, 0, 0), Vec3(60, 50, 65), Vec3(0, 0, 0), 0.02},
-                                    {Vec3(15, -10, 5), Vec3(20, 15, 25), Vec3(10, 20, 30), 0.015},
-                                    {Vec3(-20, 15, -10), Vec3(12, 18, 10), Vec3(-15, 5, 40), -0.01}},
-                                   "test phantom");
-    mu = voxelize(phantom, {32, 32, 32}, Vec3(-75, -75, -75), Vec3(75, 75, 75), 2);
-    imager.name = "ap";
-    imager.source_w_mm = Vec3(0, 0, -1000);
-    imager.center_w_mm = Vec3(0, 0, 500);
-    imager.u_w = Vec3::UnitX();
-    imager.v_w = Vec3::UnitY();
-    imager.cols = imager.rows = 64;
-    imager.du_mm = imager.dv_mm = 4.0;
+    mu = voxelize(test::transgraph_test_phantom(), {32, 32, 32}, Vec3(-75, -75, -75), Vec3(75, 75, 75), 2);
+    imager = test::transgraph_test_imager(64, 64, 4.0);
     settings.pose_range = {{-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}, {-5, 5}};
     TransgraphBuildOptions opt;
     opt.progress = false;
