@@ -18,6 +18,7 @@
 #include "reference/phantom.h"
 #include "reference/renderers.h"
 #include "reference/transgraph.h"
+#include "src/error.h"
 #include "src/scene.h"
 #include "tests/test_util.h"
 
@@ -222,6 +223,32 @@ TEST(TransgraphFast, StiffGeometries) {
     EXPECT_EQ(a.channel("valid"), b.channel("valid"));
     EXPECT_EQ(a.channel("U"), b.channel("U"));  // all invalid (0) or handed back (float64 values)
   }
+}
+
+// Stiff case (quaternion poses): scaling q by 1e-8 or 1e8 leaves the float32 DRR unchanged (R(q / |q|)
+// with a scaled norm), and a zero quaternion is refused, not rendered.
+TEST(TransgraphFast, QuaternionScaleDoesNotChangeTheImageAndZeroIsRefused) {
+  FastFixture& f = FastFixture::get();
+  const Float32Renderer r32(f.tg);
+  auto pose_at = [](double scale) {
+    Pose p;
+    p.parameterization = PoseParameterization::Quaternion;
+    p.values = {1.5, -2.0, 0.5, 0.999 * scale, 0.02 * scale, -0.01 * scale, 0.015 * scale};
+    return p;
+  };
+  const Image ref = r32.render_table(f.tables[1], f.imager, pose_at(1.0), RenderRequest{});
+  double lo = 0, hi = 0;
+  for (double x : ref.channel("U")) lo = std::min(lo, x), hi = std::max(hi, x);
+  ASSERT_GT(hi, lo);
+  for (const double scale : {1e-8, 1e8}) {
+    const Image a = r32.render_table(f.tables[1], f.imager, pose_at(scale), RenderRequest{});
+    EXPECT_EQ(a.channel("valid"), ref.channel("valid")) << scale;
+    double worst = 0;
+    for (size_t p = 0; p < a.channel("U").size(); ++p)
+      worst = std::max(worst, std::abs(a.channel("U")[p] - ref.channel("U")[p]));
+    EXPECT_LT(worst, 1e-6 * (hi - lo)) << scale;
+  }
+  EXPECT_THROW((void)r32.render_table(f.tables[1], f.imager, pose_at(0.0), RenderRequest{}), Error);
 }
 
 // L and derivative channels are not the kernel's: such requests run the float64 path, bit for bit.
