@@ -1017,9 +1017,10 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   tgfast::Table fast_table;
   const bool fast = float32_ && simd_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
   tgfast::Frame frame{};
-  // Tall tiles: a pixel row reads about one C0 row beyond the one before (the kernel prefetches it), so
-  // fewer tiles start cold.
-  constexpr int kFastRowGrain = 32;
+  // Tiles of whole rows, 16 high: the kernel overlaps up to 16 blocks of a row (a 64-column tile gave it
+  // four, and four times the per-call set-up: 10 to 20 % slower), and a pixel row reads about one C0 row
+  // beyond the one before (the kernel prefetches it), so fewer tiles start cold.
+  constexpr int kFastRowGrain = 16;
   if (fast) {
     const Vec3 D0 = e0 - p0, X0 = x0 - xs;
     for (int a = 0; a < 3; ++a) {
@@ -1035,6 +1036,8 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
     frame.Ck = static_cast<float>(-tb.om.k_min);
     frame.Cl = static_cast<float>(-tb.om.l_min);
     frame.parallel_limit = kParallelLimit;
+    const double X0d[3] = {X0[0], X0[1], X0[2]}, Xud[3] = {xu[0], xu[1], xu[2]}, Xvd[3] = {xv[0], xv[1], xv[2]};
+    tgfast::set_silhouette(frame, X0d, Xud, Xvd, W, H);
   }
 
   // Templated on the value type and layout (with_table): no per-sample branch on them.
@@ -1113,7 +1116,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
         fast_counts_.general += counts.general;
         fast_counts_.handed_back += handed;
         return int64_t{0};
-      }, kFastRowGrain, 64);
+      }, kFastRowGrain, std::max(W, 1));
       return;
     }
     for_each_tile(H, W, request, stats, [&](const auto& rows, const auto& cols) {

@@ -220,9 +220,11 @@ struct TransgraphOffsetMajor {
   // (l - l_min) the first column (row), count, max(count - 1, 0) and prefix sum (times NI for rows) as
   // int32, padded by 16 zeros; and E[k][l] (pitch E_pitch, padded by 3 in k and l) = pj NI + nj pi -
   // i0 - ni j0, the element of value (0, 0) of C0 image (k, l): value (i, j) at E + i + ni j.
+  // colG[n - 2][k] (n = 2, 3, 4; pairs, pitch colA.size()): the columns [lo, hi) that store every offset
+  // k .. k + n - 1, and rowG[n - 2][l] (n = 2, 3) the rows that store l .. l + n - 1 (empty: hi <= lo).
   // fast_ok false (arrays empty) when a value does not fit in int32.
   bool fast_ok = false;
-  std::vector<int32_t> colA, colN, colM, colP, rowA, rowN, rowM, rowP, E;
+  std::vector<int32_t> colA, colN, colM, colP, rowA, rowN, rowM, rowP, E, colG, rowG;
   int64_t E_pitch = 0;
   // Value (i, j, k, l), k and l absolute; the caller checks that it is stored.
   int64_t index(int64_t i, int64_t j, int64_t k, int64_t l) const {

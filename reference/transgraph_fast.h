@@ -19,15 +19,21 @@
 //   multiply-adds, over C0 first, then over the offsets.
 // A row is done in blocks of 16 pixels and three passes over up to 16 blocks (so that the out-of-order
 // core overlaps blocks rather than waiting on each block's long dependency chain): 1. the crossings,
-// grid coordinates and support-box decisions; 2. a plan per block; 3. the loads and interpolation.
+// grid coordinates and support-box decisions; 2. a plan per block; 3. the loads and interpolation
+// (passes 2 and 3 in a function of their own, so that the fetch has the whole register file).
+//   Silhouettes (Frame::outer, inner; once per render, in float64): a block whose columns lie outside
+//   the support box's widened silhouette on its row misses the box (U = 0, valid = 1, no per-pixel
+//   work); one inside the narrowed silhouette goes through it for certain and skips the per-pixel box
+//   test. Only blocks across the silhouette's edge run that test.
 //   Block path (the usual case): the crossings are monotone along a row (ratios of affine
 //   functions of the column), so the first and last lanes bound the block: when it spans at most three
-//   offsets k, two l, three C0 rows and 31 columns, all stored, one 32-value window per C0 image
-//   (k0 .. k0 + 2 or 3, l0 .. l0 + 1 + sl) and row is loaded and word-permuted into the lanes' pairs, then
-//   blended by the lanes' (k - k0, l - l0, j - j0) (float32 tables: two registers per window, permuted
-//   lane-wise): no gathers and no per-lane index data (a plan is
-//   the windows' addresses from a per-table (k, l) base table). Each pixel row prefetches the next C0
-//   row of its windows.
+//   offsets k, two l, three C0 rows and 31 columns, all stored (per-table tables of the columns and rows
+//   that store 2, 3 or 4 consecutive offsets), one 32-value window per C0 image
+//   (k0 .. k0 + 1 + sk, l0 .. l0 + 1 + sl) and row is loaded and word-permuted into the lanes' pairs, then
+//   blended by the lanes' (k - k0, l - l0, j - j0) (a two-source permute where one axis has two choices;
+//   float32 tables: two registers per window, permuted lane-wise): no gathers and no per-lane index data
+//   (a plan is the windows' addresses from a per-table (k, l) base table). Each pixel row prefetches the
+//   next C0 row of its windows.
 //   General path (other blocks): per-lane index data (a 16-entry window permute when
 //   the lanes' offsets span at most 15 entries, gathers otherwise), a per-lane validity test, then
 //   groups of lanes sharing (k, l, j) reading windows (16-bit values) or gathers (float32 values).
@@ -64,6 +70,8 @@ struct Table {
   const int32_t *colA = nullptr, *colN = nullptr, *colM = nullptr, *colP = nullptr;
   const int32_t *rowA = nullptr, *rowN = nullptr, *rowM = nullptr, *rowP = nullptr, *E = nullptr;
   int64_t E_pitch = 0;
+  const int32_t *colG = nullptr, *rowG = nullptr;  // (lo, hi) pairs, pitches G_pitch_k, G_pitch_l (pairs)
+  int64_t G_pitch_k = 0, G_pitch_l = 0;
 };
 // False when the table cannot take this path (not offset-major, more than 2^31 - 64 values, ...).
 bool make_table(const TransgraphTable& tb, Table* out);
@@ -77,7 +85,30 @@ struct Frame {
   float box_lo[3], box_hi[3];  // -1 - xs, n - xs per axis
   float Cs, Ct, Ks, Ka, Ck, Cl;  // fs = Cs + Ks rx, ft = Ct + Ks ry, fk = Ck + Ka rx, fl = Cl + Ka ry
   double parallel_limit;         // the float64 code's |dz| / |d| below which a line is not representable
+  // Silhouettes of the support box seen from the source, in continuous pixel coordinates (pixel centres
+  // at integers): convex polygons of n <= 8 vertices (set_silhouette; n = 0: none).
+  //   outer: the box widened by 0.01 voxel. A block whose columns lie outside it on its row holds lines
+  //          that miss the box: U = 0, valid = 1, with no per-pixel work.
+  //   inner: the box narrowed by delta = 0.05 voxel + 2 e |x3 - xs| (e the t margin below), set only when
+  //          every point of the box lies at t in [1e-3, 1 - 1e-3] of every pixel's segment (source and
+  //          detector well outside). A line through it crosses the box along more than 2 e in t, entering
+  //          after the source and leaving before the pixel: the support-box test is "through" for
+  //          certain, and a block inside it on its row skips that test.
+  struct Silhouette {
+    int n = 0;
+    double col[8], row[8];
+  };
+  Silhouette outer, inner;
 };
+
+// Fills fr.outer and fr.inner: from the pixel (0, 0)'s direction X0 = x3(0, 0) - xs and the column and row
+// steps Xu, Xv of x3 in the support box's index frame, fr.box_lo, box_hi, and the detector's size. No
+// silhouette (n = 0) when a corner is not in front of the source (the source inside or beside the box
+// along the detector plane), or the system is singular.
+void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const double Xv[3], int cols, int rows);
+// The columns of `row` inside silhouette s: [*lo, *hi] (empty: lo > hi; render_row widens the outer span
+// by one column and narrows the inner one by one).
+void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi);
 
 // True on CPUs with AVX-512 F/BW/VL/DQ and F16C (and on builds for x86-64).
 bool available();

@@ -1,7 +1,8 @@
 // Tests of the Transgraph's float32 lookup (reference/transgraph_fast.h, render.precision "float32"):
 // agreement with the float64 path for every value type, both of its paths (block and general),
 // masked tails, the stiff cases (axis-parallel rays, rays parallel to C0 and C1, a source inside the
-// support box, rays grazing it, poses outside the range), determinism and the scene setting.
+// support box, rays grazing it, poses outside the range), the support box's silhouettes that let blocks
+// skip the per-pixel box test, determinism and the scene setting.
 // The float64 path is the reference here: its own accuracy is tested in transgraph_test.cpp.
 #include "reference/transgraph_fast.h"
 
@@ -222,6 +223,133 @@ TEST(TransgraphFast, StiffGeometries) {
     const Image a = r32.render_table(tb, inside, Pose{}, req), b = r64.render_table(tb, inside, Pose{}, req);
     EXPECT_EQ(a.channel("valid"), b.channel("valid"));
     EXPECT_EQ(a.channel("U"), b.channel("U"));  // all invalid (0) or handed back (float64 values)
+  }
+}
+
+// The support box's silhouettes (Frame::outer, inner; set_silhouette), against an exact float64 slab
+// test of each pixel's line: outside the outer one (widened by a column, as render_row uses it) every line
+// misses the box; inside the inner one (narrowed by a column) every segment enters after the source,
+// leaves before the pixel and crosses more than 2 e in t. Geometries: an AP view, oblique views, a near
+// source; stiff cases: the source inside the box, a detector cutting the box, a source beside the box
+// along the detector plane, a degenerate pixel frame.
+namespace {
+
+struct SilhouetteCase {
+  double xs[3], X0[3], Xu[3], Xv[3];
+  int cols, rows;
+};
+
+// Source at `src`, detector centre `det`, unit axes u, v (pixel pitch 1.6), in the index frame of the box
+// [0, 100]^3 (its support box [-1, n] minus the source).
+SilhouetteCase view(const Vec3& src, const Vec3& det, const Vec3& u, const Vec3& v, int cols, int rows) {
+  SilhouetteCase c{};
+  const double pitch = 1.6;
+  const Vec3 p00 = det - (cols - 1) / 2.0 * pitch * u - (rows - 1) / 2.0 * pitch * v;
+  for (int a = 0; a < 3; ++a) {
+    c.xs[a] = src[a];
+    c.X0[a] = p00[a] - src[a];
+    c.Xu[a] = pitch * u[a];
+    c.Xv[a] = pitch * v[a];
+  }
+  c.cols = cols, c.rows = rows;
+  return c;
+}
+
+tgfast::Frame silhouette_frame(const SilhouetteCase& c) {
+  tgfast::Frame fr{};
+  for (int a = 0; a < 3; ++a) {
+    fr.box_lo[a] = static_cast<float>(-1.0 - c.xs[a]);
+    fr.box_hi[a] = static_cast<float>(100.0 - c.xs[a]);
+  }
+  tgfast::set_silhouette(fr, c.X0, c.Xu, c.Xv, c.cols, c.rows);
+  return fr;
+}
+
+// t_in, t_out of the line xs + t X through the box (float64 slabs); t_in > t_out: it misses.
+void line_box(const tgfast::Frame& fr, const double X[3], double* t_in, double* t_out) {
+  *t_in = -INFINITY, *t_out = INFINITY;
+  for (int a = 0; a < 3; ++a) {
+    if (X[a] == 0) {
+      if (!(fr.box_lo[a] < 0 && fr.box_hi[a] > 0)) *t_in = INFINITY, *t_out = -INFINITY;
+      continue;
+    }
+    double t0 = fr.box_lo[a] / X[a], t1 = fr.box_hi[a] / X[a];
+    if (t0 > t1) std::swap(t0, t1);
+    *t_in = std::max(*t_in, t0), *t_out = std::min(*t_out, t1);
+  }
+}
+
+}  // namespace
+
+TEST(TransgraphFast, SilhouettesBoundTheSupportBox) {
+  const Vec3 centre(50, 50, 50);
+  struct Named {
+    const char* name;
+    SilhouetteCase c;
+  };
+  std::vector<Named> views;
+  views.push_back({"AP", view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(), -Vec3::UnitZ(), 200, 180)});
+  for (const auto& [a, b] : std::vector<std::pair<double, double>>{{0.35, 0.2}, {-0.7, 0.5}, {1.2, -0.9}}) {
+    const Eigen::Matrix3d R =
+        (Eigen::AngleAxisd(a, Vec3::UnitZ()) * Eigen::AngleAxisd(b, Vec3::UnitX())).toRotationMatrix();
+    views.push_back({"oblique", view(centre + R * Vec3(0, -1000, 0), centre + R * Vec3(0, 500, 0), R * Vec3::UnitX(),
+                                     R * -Vec3::UnitZ(), 200, 180)});
+  }
+  // Near source: the box fills most of the detector (magnification about 3).
+  views.push_back({"near", view(centre + Vec3(0, -250, 0), centre + Vec3(0, 400, 0), Vec3::UnitX(), -Vec3::UnitZ(), 256, 256)});
+  for (const Named& v : views) {
+    const tgfast::Frame fr = silhouette_frame(v.c);
+    ASSERT_GT(fr.outer.n, 2) << v.name;
+    ASSERT_GT(fr.inner.n, 2) << v.name;
+    int outside = 0, inside = 0, between = 0;
+    for (int row = -3; row < v.c.rows + 3; ++row) {
+      double olo, ohi, ilo, ihi;
+      tgfast::row_span(fr.outer, row, &olo, &ohi);
+      tgfast::row_span(fr.inner, row, &ilo, &ihi);
+      for (int col = -3; col < v.c.cols + 3; ++col) {
+        double X[3], t_in, t_out;
+        for (int a = 0; a < 3; ++a) X[a] = v.c.X0[a] + col * v.c.Xu[a] + row * v.c.Xv[a];
+        line_box(fr, X, &t_in, &t_out);
+        if (col < olo - 1 || col > ohi + 1) {
+          ++outside;
+          EXPECT_LT(t_out, t_in) << v.name << " row " << row << " col " << col;
+        } else if (col >= ilo + 1 && col <= ihi - 1) {
+          ++inside;
+          EXPECT_GT(t_in, 1e-3) << v.name << " row " << row << " col " << col;
+          EXPECT_LT(t_out, 1 - 1e-3) << v.name << " row " << row << " col " << col;
+          EXPECT_GT(t_out - t_in, 4e-5) << v.name << " row " << row << " col " << col;
+        } else {
+          ++between;
+        }
+      }
+    }
+    EXPECT_GT(outside, 0) << v.name;
+    EXPECT_GT(inside, outside / 10) << v.name;
+    EXPECT_GT(between, 0) << v.name;  // the per-pixel test still decides the edge
+  }
+  {  // source inside the box: no silhouette
+    SilhouetteCase c = view(centre, centre + Vec3(0, 500, 0), Vec3::UnitX(), -Vec3::UnitZ(), 64, 64);
+    const tgfast::Frame fr = silhouette_frame(c);
+    EXPECT_EQ(fr.outer.n, 0);
+    EXPECT_EQ(fr.inner.n, 0);
+  }
+  {  // detector cutting the box (pixels inside it): an outer silhouette only
+    SilhouetteCase c = view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 20, 0), Vec3::UnitX(), -Vec3::UnitZ(), 64, 64);
+    const tgfast::Frame fr = silhouette_frame(c);
+    EXPECT_GT(fr.outer.n, 2);
+    EXPECT_EQ(fr.inner.n, 0);
+  }
+  {  // source beside the box, level with it along the detector plane (corners at t <= 0): none
+    SilhouetteCase c = view(Vec3(-300, 50, 50), Vec3(-300, 1500, 50), Vec3::UnitX(), -Vec3::UnitZ(), 64, 64);
+    const tgfast::Frame fr = silhouette_frame(c);
+    EXPECT_EQ(fr.outer.n, 0);
+    EXPECT_EQ(fr.inner.n, 0);
+  }
+  {  // degenerate pixel frame (rows parallel to columns): none
+    SilhouetteCase c = view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(), Vec3::UnitX(), 64, 64);
+    const tgfast::Frame fr = silhouette_frame(c);
+    EXPECT_EQ(fr.outer.n, 0);
+    EXPECT_EQ(fr.inner.n, 0);
   }
 }
 
