@@ -59,6 +59,19 @@ double median(std::vector<double> v) {
 }
 
 // Per pose the fastest of its timed renders; the median of those over the poses.
+// Rounds of the exact-caster / float32-lookup comparison (each round: both renderers' loops over the poses).
+constexpr int kRatioRounds = 3;
+
+std::string list_ratios(const std::vector<double>& v) {
+  std::string out;
+  char buf[32];
+  for (double x : v) {
+    std::snprintf(buf, sizeof buf, "%s%.1fx", out.empty() ? "" : ", ", x);
+    out += buf;
+  }
+  return out;
+}
+
 struct PoseTimes {
   std::vector<double> best;
   explicit PoseTimes(size_t n) : best(n, INFINITY) {}
@@ -149,6 +162,7 @@ struct Row {
   // render.precision "float32" (reference/transgraph_fast.h): U time, max |U32 - U64| / range of the
   // reference U over pixels valid in both, fraction of pixels whose valid differs.
   double f32_u_s = NAN, f32_err = NAN, f32_valid_diff = NAN;
+  std::vector<double> f32_round_ratio;  // exact / float32 lookup per round (kRatioRounds)
   double f32_block_share = NAN;  // blocks of 16 pixels the float32 kernel served by its block path
   double valid = NAN, valid_min = NAN, u_rms = NAN, u_max = NAN;
   std::vector<double> d_rms, d_max;
@@ -422,7 +436,22 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         time_loop(t_nd, naive, true, nd);
         time_loop(t_bu, blocked, false, bu);
         const int64_t blocks0 = renderer32.fast_counts().block, general0 = renderer32.fast_counts().general;
-        time_loop(t_u32, table, false, u32, &renderer32);
+        // The float32 lookup against the exact caster (the 20x figure): rounds that alternate the two
+        // renderers' loops over the poses, so that both times of the ratio come from the same minutes of
+        // these noisy machines (the exact caster's first times were taken before the build). Each
+        // renderer keeps its own loop; per pose the fastest of every round (and, for the exact caster,
+        // of its earlier loops).
+        std::vector<double> round_ratio;
+        for (int round = 0; round < kRatioRounds; ++round) {
+          PoseTimes rx(poses.size()), r32(poses.size());
+          for (int rep = 0; rep < opt.repeat; ++rep)
+            for (size_t k = 0; k < poses.size(); ++k) rx.add(k, render_timed(*exact, im, poses[k], false, exact_image));
+          time_loop(r32, table, false, u32, &renderer32);
+          round_ratio.push_back(rx.median() / r32.median());
+          for (size_t k = 0; k < poses.size(); ++k) t_exact.add(k, rx.best[k]), t_u32.add(k, r32.best[k]);
+        }
+        r.exact_s = t_exact.median();
+        r.f32_round_ratio = round_ratio;
         {
           const double b = static_cast<double>(renderer32.fast_counts().block - blocks0),
                        g = static_cast<double>(renderer32.fast_counts().general - general0);
@@ -483,11 +512,12 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
         std::fprintf(stderr,
                      "  %s %s %s: built in %.1f s, U %.2f ms (naive %.2f), U+d %.2f ms (naive %.2f), U rms "
                      "%.3g%%, worst dU rms %.3g%% of range, valid min %.4f; float32 U %.3f ms (%.1fx exact), "
-                     "max |U32 - U64| %.2g of range, %.0f%% of its blocks by the block path\n",
+                     "max |U32 - U64| %.2g of range, %.0f%% of its blocks by the block path; exact / float32 per "
+                     "round: %s\n",
                      c.name.c_str(), mult.label().c_str(), r.value_type.c_str(), r.build_s, 1e3 * r.tg_u_s,
                      1e3 * r.naive_u_s, 1e3 * r.tg_d_s, 1e3 * r.naive_d_s, 100 * r.u_rms,
                      100 * r.worst_d_rms(), r.valid_min, 1e3 * r.f32_u_s, r.exact_s / r.f32_u_s, r.f32_err,
-                     100 * r.f32_block_share);
+                     100 * r.f32_block_share, list_ratios(r.f32_round_ratio).c_str());
         out.push_back(r);
       }
       return out;
@@ -577,6 +607,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
     if (!f) fail(csv.string(), "cannot write the CSV");
     f << "ct,spacing_mult,value_type,ds_mm,dc_mm,samples,memory_mib,memory_untrimmed_mib,build_s,tg_U_s,"
          "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,float32_U_s,speedup32_vs_exact,"
+         "speedup32_vs_exact_per_round,"
          "float32_max_diff_rel_range,float32_valid_diff_fraction,float32_block_path_share,trilinear_U_s,"
          "trilinear_U_deriv_s,exact_U_s,speedup_vs_exact,speedup_deriv_vs_trilinear,valid_fraction,"
          "valid_fraction_min,U_rms_rel_range,"
@@ -588,8 +619,9 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
       f << r.ct << "," << r.mult.label() << "," << r.value_type << "," << num(r.ds_mm) << "," << num(r.dc_mm)
         << "," << r.samples << "," << num(r.mib) << "," << num(r.mib_untrimmed) << "," << num(r.build_s) << ","
         << num(r.tg_u_s) << "," << num(r.tg_d_s) << "," << num(r.naive_u_s) << "," << num(r.naive_d_s) << ","
-        << num(r.blocked_u_s) << "," << num(r.f32_u_s) << "," << num(r.exact_s / r.f32_u_s) << ","
-        << num(r.f32_err) << "," << num(r.f32_valid_diff) << "," << num(r.f32_block_share) << ","
+        << num(r.blocked_u_s) << "," << num(r.f32_u_s) << "," << num(r.exact_s / r.f32_u_s) << ",";
+      for (size_t q = 0; q < r.f32_round_ratio.size(); ++q) f << (q ? ";" : "") << num(r.f32_round_ratio[q]);
+      f << "," << num(r.f32_err) << "," << num(r.f32_valid_diff) << "," << num(r.f32_block_share) << ","
         << num(r.tri_u_s) << "," << num(r.tri_d_s) << "," << num(r.exact_s) << ","
         << num(r.exact_s / r.tg_u_s) << "," << num(r.tri_d_s / r.tg_d_s) << "," << num(r.valid) << ","
         << num(r.valid_min) << "," << num(r.u_rms) << "," << num(r.u_max);
