@@ -163,6 +163,15 @@ bool silhouette(const double* const c[3], double det, const double lo[3], const 
   --m;  // the last point is the first
   if (m < 3 || m > 8) return false;
   for (int q = 0; q < m; ++q) s->col[q] = pc[h[q]], s->row[q] = pr[h[q]];
+  s->ne = 0;
+  for (int q = 0; q < m; ++q) {
+    const int p = q + 1 == m ? 0 : q + 1;
+    double ra = s->row[q], rb = s->row[p], ca = s->col[q], cb = s->col[p];
+    if (ra == rb) continue;
+    if (ra > rb) std::swap(ra, rb), std::swap(ca, cb);
+    s->r_lo[s->ne] = ra, s->r_hi[s->ne] = rb, s->c_lo[s->ne] = ca, s->slope[s->ne] = (cb - ca) / (rb - ra);
+    ++s->ne;
+  }
   s->n = m;
   return true;
 }
@@ -171,15 +180,15 @@ bool silhouette(const double* const c[3], double det, const double lo[3], const 
 }  // namespace
 
 void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi) {
-  *lo = std::numeric_limits<double>::infinity(), *hi = -*lo;
-  for (int q = 0; q < s.n; ++q) {
-    const int p = q + 1 == s.n ? 0 : q + 1;
-    const double ra = s.row[q], rb = s.row[p], ca = s.col[q], cb = s.col[p];
-    if (!(std::min(ra, rb) <= row && row <= std::max(ra, rb))) continue;
-    const double col = ra == rb ? ca : ca + (row - ra) / (rb - ra) * (cb - ca);
-    *lo = std::min({*lo, col, ra == rb ? cb : col});
-    *hi = std::max({*hi, col, ra == rb ? cb : col});
+  // (A horizontal edge's ends are ends of its neighbours: the edges that cross the row bound the span.)
+  double a = std::numeric_limits<double>::infinity(), b = -a;
+  for (int q = 0; q < s.ne; ++q) {
+    const double col = s.c_lo[q] + (row - s.r_lo[q]) * s.slope[q];
+    const bool in = s.r_lo[q] <= row && row <= s.r_hi[q];
+    a = in ? std::min(a, col) : a;
+    b = in ? std::max(b, col) : b;
   }
+  *lo = a, *hi = b;
 }
 
 void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const double Xv[3], int cols, int rows) {
@@ -366,6 +375,7 @@ struct Front {
   alignas(64) int32_t i[16], j[16], k[16], l[16];
   __m512 A, B, C, D;
   __mmask16 lanes, m, miss_ok;
+  int c;  // first column
 };
 
 // The plan of a block; false when the block is not such a case. (float32 tables: the same windows of 32
@@ -639,13 +649,26 @@ DRRLAB_TGFAST_INLINE void store_row(double* dst, int c, __mmask16 lanes, __m512 
                         _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1))));
 }
 
+// Lanes with no lookup: U = 0, valid = 1 where `valid` (misses), else 0 (the caller rewrites lanes it
+// was handed back).
+DRRLAB_TGFAST_INLINE void store_empty(double* U_row, double* valid_row, int c, __mmask16 lanes, __mmask16 valid) {
+  const __m512d zero = _mm512_setzero_pd(), one = _mm512_set1_pd(1.0);
+  if (U_row) {
+    _mm512_mask_storeu_pd(U_row + c, static_cast<__mmask8>(lanes & 0xFF), zero);
+    _mm512_mask_storeu_pd(U_row + c + 8, static_cast<__mmask8>(lanes >> 8), zero);
+  }
+  const __mmask16 v = lanes & valid;
+  _mm512_mask_storeu_pd(valid_row + c, static_cast<__mmask8>(lanes & 0xFF), _mm512_maskz_mov_pd(static_cast<__mmask8>(v & 0xFF), one));
+  _mm512_mask_storeu_pd(valid_row + c + 8, static_cast<__mmask8>(lanes >> 8), _mm512_maskz_mov_pd(static_cast<__mmask8>(v >> 8), one));
+}
+
 constexpr int kMaxBlocks = 16;
 
 // Passes 2 and 3 of a chunk of nb blocks from column c_chunk (render_row). A function of its own: the
 // fetch then has the whole register file (inlined into the row loop, whose pass-1 constants stay live,
 // it spilled its windows to the stack).
-__attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& tb, const Front* fb, int nb, int c_chunk,
-                                                               double* U_row, double* valid_row, PathCounts* counts) {
+__attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& tb, const Front* fb, int nb, double* U_row,
+                                                               double* valid_row, PathCounts* counts) {
   const bool is16 = tb.type != 0;
   const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
   const int32_t *colA = tb.colA, *colN = tb.colN, *colM = tb.colM, *colP = tb.colP, *rowA = tb.rowA,
@@ -654,14 +677,12 @@ __attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& t
   bool planned[kMaxBlocks];
   // Pass 2.
   for (int q = 0; q < nb; ++q) {
-    const Front& F = fb[q];
-    planned[q] = false;
-    if (F.m) planned[q] = plan_block(tb, F, is16, &plan[q]);
+    planned[q] = plan_block(tb, fb[q], is16, &plan[q]);
   }
   // Pass 3.
   for (int q = 0; q < nb; ++q) {
     const Front& F = fb[q];
-    const int c = c_chunk + 16 * q;
+    const int c = F.c;
     const __m512 A = F.A, B = F.B, C = F.C, D = F.D;
     const __mmask16 m = F.m, lanes = F.lanes;
     __m512 U = zero;
@@ -785,14 +806,14 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
   for (int c_chunk = c_begin; c_chunk < c_end; c_chunk += 16 * kMaxBlocks) {
     const int c_chunk_end = std::min(c_end, c_chunk + 16 * kMaxBlocks);
     const int nb = (c_chunk_end - c_chunk + 15) / 16;
+    int nlook = 0;  // blocks with lanes to look up, in fb
     // Pass 1.
     for (int q = 0; q < nb; ++q) {
       const int c = c_chunk + 16 * q;
       const int n = std::min(16, c_chunk_end - c);
       const __mmask16 lanes = n == 16 ? __mmask16(0xFFFF) : __mmask16((1u << n) - 1);
       if (c + n - 1 < hit_lo || c > hit_hi) {  // outside the silhouette: every line misses the box
-        Front& F = fb[q];
-        F.lanes = lanes, F.m = 0, F.miss_ok = lanes;
+        store_empty(U_row, valid_row, c, lanes, lanes);
         continue;
       }
       const __m512 cf = _mm512_add_ps(_mm512_set1_ps(static_cast<float>(c)), iota);
@@ -833,11 +854,12 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       amb = (amb | ~(miss | thr | part) | (thr & ~(par_ok | par_bad))) & lanes;
       const __mmask16 miss_ok = miss & lanes & ~amb;
 
-      Front& F = fb[q];
-      F.lanes = lanes, F.m = 0, F.miss_ok = miss_ok;
       for (unsigned bits = amb; bits; bits &= bits - 1) fallback[nfb++] = c + __builtin_ctz(bits);
       const __mmask16 look = thr & par_ok & lanes & ~amb;
-      if (!look) continue;  // every lane misses the volume, or is handed back
+      if (!look) {  // every lane misses the volume, or is handed back
+        store_empty(U_row, valid_row, c, lanes, miss_ok);
+        continue;
+      }
       // Crossings and grid coordinates (every lane; only those of m are used).
       const __m512 r0 = _mm512_rcp14_ps(dz);  // 1 / dz: rcp14 and one Newton step (relative error ~ 2^-23)
       const __m512 inv_dz = _mm512_mul_ps(r0, _mm512_fnmadd_ps(dz, r0, two));
@@ -850,14 +872,19 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       const __mmask16 g_k = _mm512_cmp_ps_mask(fk, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fk, nK1, _CMP_LT_OQ);
       const __mmask16 g_l = _mm512_cmp_ps_mask(fl, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fl, nL1, _CMP_LT_OQ);
       const __mmask16 m = look & (g_s & g_t) & (g_k & g_l);  // lanes to look up
-      F.m = m;
+      if (!m) {
+        store_empty(U_row, valid_row, c, lanes, miss_ok);
+        continue;
+      }
+      Front& F = fb[nlook++];  // passes 2 and 3
+      F.c = c, F.lanes = lanes, F.m = m, F.miss_ok = miss_ok;
       const __m512i i = _mm512_cvttps_epi32(fs), j = _mm512_cvttps_epi32(ft);
       const __m512i k = _mm512_cvttps_epi32(fk), l = _mm512_cvttps_epi32(fl);
       _mm512_store_si512(F.i, i), _mm512_store_si512(F.j, j), _mm512_store_si512(F.k, k), _mm512_store_si512(F.l, l);
       F.A = _mm512_sub_ps(fs, _mm512_cvtepi32_ps(i)), F.B = _mm512_sub_ps(ft, _mm512_cvtepi32_ps(j));
       F.C = _mm512_sub_ps(fk, _mm512_cvtepi32_ps(k)), F.D = _mm512_sub_ps(fl, _mm512_cvtepi32_ps(l));
     }
-    finish_blocks(tb, fb, nb, c_chunk, U_row, valid_row, counts);
+    if (nlook) finish_blocks(tb, fb, nlook, U_row, valid_row, counts);
   }
   return nfb;
 }
