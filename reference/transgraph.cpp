@@ -1017,7 +1017,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   tgfast::Table fast_table;
   const bool fast = float32_ && simd_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
   tgfast::Frame frame{};
-  // Tiles of whole rows, 16 high: the kernel overlaps up to 16 blocks of a row (a 64-column tile gave it
+  // Tiles of whole rows, at most 16 high: the kernel overlaps up to 16 blocks of a row (a 64-column tile gave it
   // four, and four times the per-call set-up: 10 to 20 % slower), and a pixel row reads about one C0 row
   // beyond the one before (the kernel prefetches it), so fewer tiles start cold.
   constexpr int kFastRowGrain = 16;
@@ -1037,7 +1037,9 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
     frame.Cl = static_cast<float>(-tb.om.l_min);
     frame.parallel_limit = kParallelLimit;
     const double X0d[3] = {X0[0], X0[1], X0[2]}, Xud[3] = {xu[0], xu[1], xu[2]}, Xvd[3] = {xv[0], xv[1], xv[2]};
-    tgfast::set_silhouette(frame, X0d, Xud, Xvd, W, H);
+    const double lo[3] = {-1.0 - xs[0], -1.0 - xs[1], -1.0 - xs[2]},
+                 hi[3] = {box_hi[0] - xs[0], box_hi[1] - xs[1], box_hi[2] - xs[2]};
+    tgfast::set_silhouette(frame, lo, hi, X0d, Xud, Xvd, W, H);
   }
 
   // Templated on the value type and layout (with_table): no per-sample branch on them.

@@ -191,7 +191,8 @@ void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi) {
   *lo = a, *hi = b;
 }
 
-void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const double Xv[3], int cols, int rows) {
+void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3], const double Xu[3],
+                    const double Xv[3], int cols, int rows) {
   fr.outer.n = fr.inner.n = 0;
   const double* c[3] = {X0, Xu, Xv};
   const double det = det3(c[0], c[1], c[2]);
@@ -199,7 +200,7 @@ void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const dou
   if (!std::isfinite(det) || std::abs(det) <= 1e-12 * norm(X0) * norm(Xu) * norm(Xv)) return;
   double lo[3], hi[3], t_lo, t_hi;
   constexpr double kWiden = 0.01;  // voxels
-  for (int a = 0; a < 3; ++a) lo[a] = double(fr.box_lo[a]) - kWiden, hi[a] = double(fr.box_hi[a]) + kWiden;
+  for (int a = 0; a < 3; ++a) lo[a] = box_lo[a] - kWiden, hi[a] = box_hi[a] + kWiden;
   if (!silhouette(c, det, lo, hi, &fr.outer, &t_lo, &t_hi)) return;
   // Inner: the longest segment (|x3 - xs| is convex in the pixel, so at a detector corner) sets delta.
   double len = 0;
@@ -210,7 +211,7 @@ void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const dou
   }
   const double delta = 0.05 + 2.0 * kMarginT * len;
   for (int a = 0; a < 3; ++a) {
-    lo[a] = double(fr.box_lo[a]), hi[a] = double(fr.box_hi[a]);
+    lo[a] = box_lo[a], hi[a] = box_hi[a];
     if (hi[a] - lo[a] <= 4 * delta) return;
   }
   double box_t_lo, box_t_hi;
@@ -241,6 +242,13 @@ bool available() {
 #define DRRLAB_TGFAST_UNROLL _Pragma("GCC unroll 64")
 
 namespace {
+
+// Where element e of `base` would be, for a prefetch (which does not fault): e may lie past the table, so
+// the address is computed as an integer, not by pointer arithmetic.
+template <class T>
+inline const char* prefetch_address(const T* base, int64_t e) {
+  return reinterpret_cast<const char*>(reinterpret_cast<uintptr_t>(base) + static_cast<uintptr_t>(e * int64_t{sizeof(T)}));
+}
 
 // The lane of v that the broadcast index `lane` names (a permute, not a store and reload: a wide store
 // does not forward to narrow loads).
@@ -341,7 +349,7 @@ DRRLAB_TGFAST_INLINE void load_cells16(const Table& tb, __mmask16 ok, const __m5
       w[b][1] = _mm512_mask_mov_epi16(w[b][1], g32, _mm512_permutexvar_epi16(perm, load32(tb, e0 + stride)));
       // The next pixel row reads about one C0 row further: fetch row j + 2 of this window now (a
       // prefetch does not fault, wherever it points).
-      const char* next = reinterpret_cast<const char*>(tb.v16 + e0 + 2 * stride);
+      const char* next = prefetch_address(tb.v16, e0 + 2 * stride);
       _mm_prefetch(next, _MM_HINT_T0);
       _mm_prefetch(next + 62, _MM_HINT_T0);
     }
@@ -402,7 +410,7 @@ DRRLAB_TGFAST_INLINE bool plan_block(const Table& tb, const Front& F, bool is16,
   const __m512i rel = _mm512_sub_epi32(i, _mm512_set1_epi32(i0));
   // Every lane inside (monotone up to rounding: checked).
   const __mmask16 out =
-      _mm512_mask_cmpgt_epu32_mask(m, rel, _mm512_set1_epi32(30)) |
+      _mm512_mask_cmpgt_epu32_mask(m, rel, _mm512_set1_epi32(si)) |
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(k, _mm512_set1_epi32(k0)), _mm512_set1_epi32(sk)) |
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(l, _mm512_set1_epi32(l0)), _mm512_set1_epi32(sl)) |
       _mm512_mask_cmpgt_epu32_mask(m, _mm512_sub_epi32(j, _mm512_set1_epi32(j0)), _mm512_set1_epi32(sj));
@@ -418,10 +426,10 @@ DRRLAB_TGFAST_INLINE bool plan_block(const Table& tb, const Front& F, bool is16,
   const __m512i stride_a = _mm512_permutexvar_epi32(by_a, _mm512_castsi128_si512(stride));
   const __m512i e = _mm512_add_epi32(Ev, _mm512_add_epi32(_mm512_set1_epi32(i0),
                                                            _mm512_mullo_epi32(stride_a, _mm512_set1_epi32(j0))));
-  // Every window inside the table (the fetch loads without bounds checks): a window starts at a stored
-  // value (or at column i0 of a padding offset, whose E and stride are 0), so only the last can run past
-  // the end; such a block takes the general path. (Values fit in int32: make_table.)
-  const __mmask16 used = sk == 2 ? 0x7777 : sk == 1 ? 0x0777 : 0x0077;
+  // Every window the fetch loads (a < 2 + sk, b < 2 + sl, rows to j0 + 1 + sj) inside the table: they start
+  // at stored values, so only the last can run past the end; such a block takes the general path. (Values
+  // fit in int32: make_table.)
+  const __mmask16 used = static_cast<__mmask16>((sl ? 0x7 : 0x3) * (sk == 2 ? 0x1111 : sk == 1 ? 0x0111 : 0x0011));
   const __m512i end = _mm512_add_epi32(e, _mm512_mullo_epi32(stride_a, _mm512_set1_epi32(1 + sj)));
   if (_mm512_mask_cmpgt_epi32_mask(used, end, _mm512_set1_epi32(static_cast<int32_t>(tb.count - 32)))) return false;
   _mm512_store_si512(p->e, e);
@@ -513,7 +521,7 @@ struct Fetch16 {
         DRRLAB_TGFAST_UNROLL
         for (int r = 0; r < NR; ++r) R[a][b][r] = _mm512_loadu_si512(tb.v16 + p.at(a, b, r));
         // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
-        const char* next = reinterpret_cast<const char*>(tb.v16 + p.at(a, b, NR));
+        const char* next = prefetch_address(tb.v16, p.at(a, b, NR));
         _mm_prefetch(next, _MM_HINT_T0);
         _mm_prefetch(next + 62, _MM_HINT_T0);
       }
@@ -585,7 +593,7 @@ struct Fetch32 {
           W[0][a][b][r] = _mm512_permutex2var_ps(x0, p.rel, x1);
           W[1][a][b][r] = _mm512_permutex2var_ps(x0, rel1, x1);
         }
-        const char* next = reinterpret_cast<const char*>(tb.v32 + p.at(a, b, NR));
+        const char* next = prefetch_address(tb.v32, p.at(a, b, NR));
         _mm_prefetch(next, _MM_HINT_T0);
         _mm_prefetch(next + 64, _MM_HINT_T0);
         _mm_prefetch(next + 124, _MM_HINT_T0);
@@ -800,8 +808,9 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
   }
   // Three passes over the row's blocks of 16 pixels (at most kMaxBlocks at a time), so that the out-of-order
   // core overlaps blocks instead of waiting on each one's long chain (crossings -> lookup plan -> loads ->
-  // interpolation): 1. crossings, grid coordinates and the lanes to look up; 2. the plans of 16-bit
-  // blocks of the usual shape; 3. their loads and interpolation; the other blocks by the general path.
+  // interpolation): 1. crossings, grid coordinates and the lanes to look up (blocks with none are written
+  // here); 2. (finish_blocks) the plans of the others; 3. their loads and interpolation, by the block path
+  // or the general path.
   alignas(64) Front fb[kMaxBlocks];
   for (int c_chunk = c_begin; c_chunk < c_end; c_chunk += 16 * kMaxBlocks) {
     const int c_chunk_end = std::min(c_end, c_chunk + 16 * kMaxBlocks);

@@ -104,11 +104,13 @@ struct Frame {
   Silhouette outer, inner;
 };
 
-// Fills fr.outer and fr.inner: from the pixel (0, 0)'s direction X0 = x3(0, 0) - xs and the column and row
-// steps Xu, Xv of x3 in the support box's index frame, fr.box_lo, box_hi, and the detector's size. No
-// silhouette (n = 0) when a corner is not in front of the source (the source inside or beside the box
-// along the detector plane), or the system is singular.
-void set_silhouette(Frame& fr, const double X0[3], const double Xu[3], const double Xv[3], int cols, int rows);
+// Fills fr.outer and fr.inner: from the support box [box_lo, box_hi] relative to the source (-1 - xs,
+// n - xs per axis, in double: Frame::box_lo, box_hi are their float roundings), the pixel (0, 0)'s direction
+// X0 = x3(0, 0) - xs and the column and row steps Xu, Xv of x3 in the support box's index frame, and the
+// detector's size. No silhouette (n = 0) when a corner is not in front of the source (the source inside or
+// beside the box along the detector plane), or the system is singular.
+void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3], const double Xu[3],
+                    const double Xv[3], int cols, int rows);
 // The columns of `row` inside silhouette s: [*lo, *hi] (empty: lo > hi; render_row widens the outer span
 // by one column and narrows the inner one by one).
 void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi);

@@ -257,23 +257,27 @@ SilhouetteCase view(const Vec3& src, const Vec3& det, const Vec3& u, const Vec3&
 
 tgfast::Frame silhouette_frame(const SilhouetteCase& c) {
   tgfast::Frame fr{};
+  double lo[3], hi[3];
   for (int a = 0; a < 3; ++a) {
-    fr.box_lo[a] = static_cast<float>(-1.0 - c.xs[a]);
-    fr.box_hi[a] = static_cast<float>(100.0 - c.xs[a]);
+    lo[a] = -1.0 - c.xs[a], hi[a] = 100.0 - c.xs[a];
+    fr.box_lo[a] = static_cast<float>(lo[a]);
+    fr.box_hi[a] = static_cast<float>(hi[a]);
   }
-  tgfast::set_silhouette(fr, c.X0, c.Xu, c.Xv, c.cols, c.rows);
+  tgfast::set_silhouette(fr, lo, hi, c.X0, c.Xu, c.Xv, c.cols, c.rows);
   return fr;
 }
 
-// t_in, t_out of the line xs + t X through the box (float64 slabs); t_in > t_out: it misses.
-void line_box(const tgfast::Frame& fr, const double X[3], double* t_in, double* t_out) {
+// t_in, t_out of the line xs + t X through the support box (float64 slabs, exact bounds); t_in > t_out:
+// it misses.
+void line_box(const SilhouetteCase& c, const double X[3], double* t_in, double* t_out) {
   *t_in = -INFINITY, *t_out = INFINITY;
   for (int a = 0; a < 3; ++a) {
+    const double lo = -1.0 - c.xs[a], hi = 100.0 - c.xs[a];
     if (X[a] == 0) {
-      if (!(fr.box_lo[a] < 0 && fr.box_hi[a] > 0)) *t_in = INFINITY, *t_out = -INFINITY;
+      if (!(lo < 0 && hi > 0)) *t_in = INFINITY, *t_out = -INFINITY;
       continue;
     }
-    double t0 = fr.box_lo[a] / X[a], t1 = fr.box_hi[a] / X[a];
+    double t0 = lo / X[a], t1 = hi / X[a];
     if (t0 > t1) std::swap(t0, t1);
     *t_in = std::max(*t_in, t0), *t_out = std::min(*t_out, t1);
   }
@@ -309,7 +313,7 @@ TEST(TransgraphFast, SilhouettesBoundTheSupportBox) {
       for (int col = -3; col < v.c.cols + 3; ++col) {
         double X[3], t_in, t_out;
         for (int a = 0; a < 3; ++a) X[a] = v.c.X0[a] + col * v.c.Xu[a] + row * v.c.Xv[a];
-        line_box(fr, X, &t_in, &t_out);
+        line_box(v.c, X, &t_in, &t_out);
         if (col < olo - 1 || col > ohi + 1) {
           ++outside;
           EXPECT_LT(t_out, t_in) << v.name << " row " << row << " col " << col;
