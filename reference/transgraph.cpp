@@ -1023,11 +1023,13 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   constexpr int kFastRowGrain = 16;
   if (fast) {
     const Vec3 D0 = e0 - p0, X0 = x0 - xs;
+    double lo[3], hi[3];  // the support box relative to the source
     for (int a = 0; a < 3; ++a) {
       frame.D0[a] = D0[a], frame.Dv[a] = ev[a], frame.Du[a] = static_cast<float>(eu[a]);
       frame.X0[a] = X0[a], frame.Xv[a] = xv[a], frame.Xu[a] = static_cast<float>(xu[a]);
-      frame.box_lo[a] = static_cast<float>(-1.0 - xs[a]);
-      frame.box_hi[a] = static_cast<float>(box_hi[a] - xs[a]);
+      lo[a] = -1.0 - xs[a], hi[a] = box_hi[a] - xs[a];
+      frame.box_lo[a] = static_cast<float>(lo[a]);
+      frame.box_hi[a] = static_cast<float>(hi[a]);
     }
     frame.Cs = static_cast<float>((p0.x() - tb.s_lo_mm) * inv_ds);
     frame.Ct = static_cast<float>((p0.y() - tb.t_lo_mm) * inv_ds);
@@ -1036,10 +1038,7 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
     frame.Ck = static_cast<float>(-tb.om.k_min);
     frame.Cl = static_cast<float>(-tb.om.l_min);
     frame.parallel_limit = kParallelLimit;
-    const double X0d[3] = {X0[0], X0[1], X0[2]}, Xud[3] = {xu[0], xu[1], xu[2]}, Xvd[3] = {xv[0], xv[1], xv[2]};
-    const double lo[3] = {-1.0 - xs[0], -1.0 - xs[1], -1.0 - xs[2]},
-                 hi[3] = {box_hi[0] - xs[0], box_hi[1] - xs[1], box_hi[2] - xs[2]};
-    tgfast::set_silhouette(frame, lo, hi, X0d, Xud, Xvd, W, H);
+    tgfast::set_silhouette(frame, lo, hi, X0.data(), xu.data(), xv.data(), W, H);
   }
 
   // Templated on the value type and layout (with_table): no per-sample branch on them.

@@ -162,11 +162,10 @@ bool silhouette(const double* const c[3], double det, const double lo[3], const 
   }
   --m;  // the last point is the first
   if (m < 3 || m > 8) return false;
-  for (int q = 0; q < m; ++q) s->col[q] = pc[h[q]], s->row[q] = pr[h[q]];
   s->ne = 0;
   for (int q = 0; q < m; ++q) {
     const int p = q + 1 == m ? 0 : q + 1;
-    double ra = s->row[q], rb = s->row[p], ca = s->col[q], cb = s->col[p];
+    double ra = pr[h[q]], rb = pr[h[p]], ca = pc[h[q]], cb = pc[h[p]];
     if (ra == rb) continue;
     if (ra > rb) std::swap(ra, rb), std::swap(ca, cb);
     s->r_lo[s->ne] = ra, s->r_hi[s->ne] = rb, s->c_lo[s->ne] = ca, s->slope[s->ne] = (cb - ca) / (rb - ra);
@@ -364,14 +363,16 @@ DRRLAB_TGFAST_INLINE void load_cells16(const Table& tb, __mmask16 ok, const __m5
 // (j0 .. j0 + 1 + sj) serves all lanes (8 to 48 loads and word permutes, and blends by the lanes'
 // k - k0, l - l0, j - j0), with no per-lane index data. The (sj, sl, sk) shape is a template argument
 // of the fetch (fetch_block): no data-dependent branch inside a block.
+enum LaneSet { kK1, kK2, kL1, kJ1, kJ2 };
 struct BlockPlan {
   __m512i perm;        // words i - i0 (low half) and i + 1 - i0 (high half)
   alignas(64) int32_t e[16];      // e[4 a + b] (b < 3): element of value (i0, j0) of image (k0 + a, l0 + b)
   alignas(16) int32_t stride[4];  // row stride of the images of offset k0 + a
   __m512i rel;         // i - i0 (float32 tables)
-  // Lanes (both word halves) at k0 + 1 or more, k0 + 2, l0 + 1, j0 + 1 or more, j0 + 2; and as lanes.
-  __mmask32 mk1, mk2, ml, mj1, mj2;
-  __mmask16 qk1, qk2, ql, qj1, qj2;
+  // The lanes at k0 + 1 or more, k0 + 2, l0 + 1, j0 + 1 or more, j0 + 2 (index kK1 ... kJ2): as lanes (q)
+  // and on both word halves (w, 16-bit tables).
+  __mmask16 q[5];
+  __mmask32 w[5];
   int shape;           // sj + 3 sl + 6 sk
   // Element of row j0 + r of image (k0 + a, l0 + b) at column i0.
   int64_t at(int a, int b, int r) const { return int64_t{e[4 * a + b]} + int64_t{r} * stride[a]; }
@@ -435,16 +436,14 @@ DRRLAB_TGFAST_INLINE bool plan_block(const Table& tb, const Front& F, bool is16,
   _mm512_store_si512(p->e, e);
   _mm_store_si128(reinterpret_cast<__m128i*>(p->stride), stride);
   p->rel = rel;
-  p->qk1 = _mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0));
-  p->qk2 = _mm512_mask_cmpeq_epi32_mask(m, k, _mm512_set1_epi32(k0 + 2));
-  p->ql = _mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0));
-  p->qj1 = _mm512_mask_cmpneq_epi32_mask(m, j, _mm512_set1_epi32(j0));
-  p->qj2 = _mm512_mask_cmpeq_epi32_mask(m, j, _mm512_set1_epi32(j0 + 2));
+  p->q[kK1] = _mm512_mask_cmpneq_epi32_mask(m, k, _mm512_set1_epi32(k0));
+  p->q[kK2] = _mm512_mask_cmpeq_epi32_mask(m, k, _mm512_set1_epi32(k0 + 2));
+  p->q[kL1] = _mm512_mask_cmpneq_epi32_mask(m, l, _mm512_set1_epi32(l0));
+  p->q[kJ1] = _mm512_mask_cmpneq_epi32_mask(m, j, _mm512_set1_epi32(j0));
+  p->q[kJ2] = _mm512_mask_cmpeq_epi32_mask(m, j, _mm512_set1_epi32(j0 + 2));
   if (is16) {
     p->perm = word_pairs(rel);
-    p->mk1 = _mm512_kunpackw(p->qk1, p->qk1), p->mk2 = _mm512_kunpackw(p->qk2, p->qk2);
-    p->ml = _mm512_kunpackw(p->ql, p->ql), p->mj1 = _mm512_kunpackw(p->qj1, p->qj1);
-    p->mj2 = _mm512_kunpackw(p->qj2, p->qj2);
+    for (int n = 0; n < 5; ++n) p->w[n] = _mm512_kunpackw(p->q[n], p->q[n]);
   }
   p->shape = sj + 3 * sl + 6 * sk;
   return true;
@@ -455,21 +454,13 @@ struct Words {
   using V = __m512i;
   using M = __mmask32;
   DRRLAB_TGFAST_INLINE static V blend(V a, M m, V b) { return _mm512_mask_mov_epi16(a, m, b); }
-  static M k1(const BlockPlan& p) { return p.mk1; }
-  static M k2(const BlockPlan& p) { return p.mk2; }
-  static M l1(const BlockPlan& p) { return p.ml; }
-  static M j1(const BlockPlan& p) { return p.mj1; }
-  static M j2(const BlockPlan& p) { return p.mj2; }
+  static M mask(const BlockPlan& p, LaneSet n) { return p.w[n]; }
 };
 struct Floats {
   using V = __m512;
   using M = __mmask16;
   DRRLAB_TGFAST_INLINE static V blend(V a, M m, V b) { return _mm512_mask_mov_ps(a, m, b); }
-  static M k1(const BlockPlan& p) { return p.qk1; }
-  static M k2(const BlockPlan& p) { return p.qk2; }
-  static M l1(const BlockPlan& p) { return p.ql; }
-  static M j1(const BlockPlan& p) { return p.qj1; }
-  static M j2(const BlockPlan& p) { return p.qj2; }
+  static M mask(const BlockPlan& p, LaneSet n) { return p.q[n]; }
 };
 
 // Window (a, b, c) of an array W[a][b][c] of nl x nr of T::V.
@@ -491,17 +482,17 @@ DRRLAB_TGFAST_INLINE typename T::V select_window(const BlockPlan& p, const At& a
     DRRLAB_TGFAST_UNROLL
     for (int b = 0; b <= SL; ++b) {
       x[b] = at(dk + a, dl + b, r);
-      if constexpr (SJ >= 1) x[b] = T::blend(x[b], T::j1(p), at(dk + a, dl + b, r + 1));
-      if constexpr (SJ == 2) x[b] = T::blend(x[b], T::j2(p), at(dk + a, dl + b, r + 2));
+      if constexpr (SJ >= 1) x[b] = T::blend(x[b], T::mask(p, kJ1), at(dk + a, dl + b, r + 1));
+      if constexpr (SJ == 2) x[b] = T::blend(x[b], T::mask(p, kJ2), at(dk + a, dl + b, r + 2));
     }
     if constexpr (SL)
-      y[a] = T::blend(x[0], T::l1(p), x[1]);
+      y[a] = T::blend(x[0], T::mask(p, kL1), x[1]);
     else
       y[a] = x[0];
   }
   typename T::V z = y[0];
-  if constexpr (SK >= 1) z = T::blend(z, T::k1(p), y[1]);
-  if constexpr (SK == 2) z = T::blend(z, T::k2(p), y[2]);
+  if constexpr (SK >= 1) z = T::blend(z, T::mask(p, kK1), y[1]);
+  if constexpr (SK == 2) z = T::blend(z, T::mask(p, kK2), y[2]);
   return z;
 }
 
@@ -527,7 +518,7 @@ struct Fetch16 {
       }
     const __m512i second = _mm512_set1_epi16(32);
     if constexpr (SJ == 1) {
-      const __m512i idx = _mm512_mask_add_epi16(p.perm, p.mj1, p.perm, second);
+      const __m512i idx = _mm512_mask_add_epi16(p.perm, p.w[kJ1], p.perm, second);
       __m512i W[NK][NL][2];
       DRRLAB_TGFAST_UNROLL
       for (int a = 0; a < NK; ++a)
@@ -543,7 +534,7 @@ struct Fetch16 {
           DRRLAB_TGFAST_UNROLL
           for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<0, SL, SK, Words>(p, at, dk, dl, r);
     } else if constexpr (SJ == 0 && SK == 1) {
-      const __m512i idx = _mm512_mask_add_epi16(p.perm, p.mk1, p.perm, second);
+      const __m512i idx = _mm512_mask_add_epi16(p.perm, p.w[kK1], p.perm, second);
       DRRLAB_TGFAST_UNROLL
       for (int dk = 0; dk < 2; ++dk)
         DRRLAB_TGFAST_UNROLL
@@ -552,7 +543,7 @@ struct Fetch16 {
           for (int r = 0; r < 2; ++r) {
             __m512i x = _mm512_permutex2var_epi16(R[dk][dl][r], idx, R[dk + 1][dl][r]);
             if constexpr (SL)
-              x = Words::blend(x, p.ml, _mm512_permutex2var_epi16(R[dk][dl + 1][r], idx, R[dk + 1][dl + 1][r]));
+              x = Words::blend(x, p.w[kL1], _mm512_permutex2var_epi16(R[dk][dl + 1][r], idx, R[dk + 1][dl + 1][r]));
             w[dk + 2 * dl][r] = x;
           }
     } else {

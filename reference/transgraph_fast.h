@@ -95,8 +95,7 @@ struct Frame {
   //          after the source and leaving before the pixel: the support-box test is "through" for
   //          certain, and a block inside it on its row skips that test.
   struct Silhouette {
-    int n = 0;                     // vertices
-    double col[8], row[8];
+    int n = 0;  // vertices
     // Its non-horizontal edges, for row_span: rows [r_lo, r_hi], column c_lo at r_lo, dcol / drow.
     int ne = 0;
     double r_lo[8], r_hi[8], c_lo[8], slope[8];
