@@ -7,7 +7,9 @@
 
 #include "drrlab/version.h"
 #include "reference/renderers.h"
+#include "src/atomic_file.h"
 #include "src/error.h"
+#include "src/hash.h"
 #include "src/scene.h"
 
 namespace drrlab {
@@ -60,21 +62,12 @@ void write_golden_manifest(const std::filesystem::path& manifest, const std::vec
     if (!c.note.empty()) cj["note"] = c.note;
     j["cases"].push_back(cj);
   }
-  const auto tmp = manifest.string() + ".tmp";
-  {
-    std::ofstream out(tmp);
-    out << j.dump(2) << "\n";
-    if (!out) fail(manifest.string(), "cannot write the golden manifest");
-  }
-  std::filesystem::rename(tmp, manifest);
+  write_file_atomically(manifest, j.dump(2) + "\n", "golden manifest");
 }
 
 std::string data_checksum(const std::vector<ExrPart>& parts) {
-  uint64_t h = 1469598103934665603ull;
-  auto mix = [&h](const void* p, size_t n) {
-    const auto* b = static_cast<const unsigned char*>(p);
-    for (size_t k = 0; k < n; ++k) h = (h ^ b[k]) * 1099511628211ull;
-  };
+  uint64_t h = kFnv1aSeed;
+  auto mix = [&h](const void* p, size_t n) { h = fnv1a(p, n, h); };
   for (const auto& part : parts) {
     mix(part.name.data(), part.name.size());
     for (size_t c = 0; c < part.image.names.size(); ++c) {
@@ -87,9 +80,7 @@ std::string data_checksum(const std::vector<ExrPart>& parts) {
       }
     }
   }
-  char hex[17];
-  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(h));
-  return hex;
+  return hex64(h);
 }
 
 GoldenCheck check_golden_case(const GoldenCase& c, const std::filesystem::path& dir,

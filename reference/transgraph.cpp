@@ -22,7 +22,9 @@
 #include "drrlab/version.h"
 #include "reference/exact_caster.h"
 #include "reference/trilinear.h"
+#include "src/atomic_file.h"
 #include "src/error.h"
+#include "src/hash.h"
 #include "src/numerics.h"
 #include "src/strict_json.h"
 
@@ -1140,11 +1142,6 @@ namespace {
 
 constexpr char kMagic[8] = {'D', 'R', 'R', 'L', 'A', 'B', 'T', 'G'};
 
-uint64_t fnv1a(const unsigned char* p, size_t n, uint64_t h = 1469598103934665603ull) {
-  for (size_t i = 0; i < n; ++i) h = (h ^ p[i]) * 1099511628211ull;
-  return h;
-}
-
 json mat_json(const Eigen::Matrix4d& m) {
   json a = json::array();
   for (int r = 0; r < 4; ++r)
@@ -1221,8 +1218,51 @@ struct Mapping {
 };
 
 // Maps and checks a file; returns the mapping, the header and the data offset.
+// The size in bytes a Transgraph file (complete or shard) must have by its header: per table
+// the sub-array records, the values and the padding to 8 bytes, then the 8-byte checksum. Throws
+// naming `file` when the header lacks what the size needs.
+uint64_t file_bytes_by_header(const json& h, size_t data_offset, const std::string& file) {
+  uint64_t bytes = data_offset;
+  try {
+    const bool shard = h.at("format") == "drrlab transgraph shard";
+    const json full = shard ? json::parse(h.at("transgraph_header").get<std::string>()) : json();
+    for (const json& t : h.at("tables")) {
+      const int64_t ns = t.at("ns").get<int64_t>(), nt = t.at("nt").get<int64_t>();
+      int64_t values = 0;
+      size_t value_bytes = sizeof(float);  // shards hold float32
+      if (shard) {
+        const auto range = t.at("values").get<std::array<int64_t, 2>>();
+        values = range[1] - range[0];
+      } else {
+        TransgraphValueType type = TransgraphValueType::kFloat32;
+        if (!parse_transgraph_value_type(t.at("value_type").get<std::string>(), &type))
+          fail(file, "unknown Transgraph value type " + t.at("value_type").dump());
+        value_bytes = transgraph_value_bytes(type);
+        values = t.at("value_count").get<int64_t>();
+      }
+      if (ns < 0 || nt < 0 || values < 0 || ns * nt > (int64_t{1} << 40) || values > (int64_t{1} << 50))
+        fail(file, "corrupt Transgraph header (table sizes)");
+      bytes += static_cast<uint64_t>(ns * nt) * 24;
+      bytes = (bytes + static_cast<uint64_t>(values) * value_bytes + 7) / 8 * 8;
+    }
+  } catch (const Error&) {
+    throw;
+  } catch (const std::exception& e) {
+    fail(file, std::string("corrupt Transgraph header: ") + e.what());
+  }
+  return bytes + 8;
+}
+
+std::string byte_count(uint64_t n) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, "%llu bytes", static_cast<unsigned long long>(n));
+  return buf;
+}
+
+// Maps a Transgraph file and checks its magic, version, header, size (against the size its header
+// describes) and, with verify_checksum, its checksum.
 std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* header, size_t* data_offset,
-                                     uint32_t* version_out = nullptr) {
+                                     uint32_t* version_out = nullptr, bool verify_checksum = true) {
   const std::string file = path.string();
   const int fd = ::open(file.c_str(), O_RDONLY);
   if (fd < 0) fail(file, "cannot open the Transgraph file");
@@ -1251,15 +1291,25 @@ std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* he
   uint64_t header_len;
   std::memcpy(&header_len, p + 16, 8);
   if (header_len > m->size - 32) fail(file, "truncated Transgraph file (header runs past the end)");
-  uint64_t stored;
-  std::memcpy(&stored, p + m->size - 8, 8);
-  if (fnv1a(p, m->size - 8) != stored) fail(file, "corrupt or truncated Transgraph file (checksum mismatch)");
   try {
     *header = json::parse(std::string(reinterpret_cast<const char*>(p + 24), header_len));
   } catch (const std::exception& e) {
     fail(file, std::string("corrupt Transgraph header: ") + e.what());
   }
   *data_offset = (24 + header_len + 7) / 8 * 8;
+  if (!header->is_object() || !header->contains("format"))
+    fail(file, "corrupt Transgraph header (no format)");
+  const uint64_t expect = file_bytes_by_header(*header, *data_offset, file);
+  if (m->size < expect)
+    fail(file, "truncated Transgraph file: " + byte_count(m->size) + ", its header describes " + byte_count(expect));
+  if (m->size > expect)
+    fail(file, "corrupt Transgraph file: " + byte_count(m->size) + ", longer than the " + byte_count(expect) +
+                   " its header describes");
+  if (verify_checksum) {
+    uint64_t stored;
+    std::memcpy(&stored, p + m->size - 8, 8);
+    if (fnv1a(p, m->size - 8) != stored) fail(file, "corrupt Transgraph file (checksum mismatch)");
+  }
   return m;
 }
 
@@ -1270,41 +1320,20 @@ namespace {
 constexpr const char* kFormat = "drrlab transgraph";
 constexpr const char* kShardFormat = "drrlab transgraph shard";
 
-std::string hex64(uint64_t x) {
-  char buf[17];
-  std::snprintf(buf, sizeof buf, "%016llx", static_cast<unsigned long long>(x));
-  return buf;
-}
-
-// Writes a file through a temporary name, hashing every byte (FNV-1a 64); commit() appends the
-// checksum and renames it into place. Removes the temporary file when not committed.
+// Writes a Transgraph file (complete or shard) through an AtomicFile, hashing every byte (FNV-1a
+// 64). commit() appends the checksum; the file is renamed into place only when its byte count is
+// the one its header describes and it reads back: header, size and checksum (map_checked).
 class HashedFileWriter {
  public:
-  explicit HashedFileWriter(const std::filesystem::path& path)
-      : path_(path.string()),
-        tmp_(path_ + ".tmp" + std::to_string(::getpid())),
-        out_(tmp_, std::ios::binary) {
-    if (!out_) fail(path_, "cannot write the Transgraph file");
-  }
-  ~HashedFileWriter() {
-    if (!committed_) {
-      out_.close();
-      std::error_code ec;
-      std::filesystem::remove(tmp_, ec);
-    }
-  }
-  HashedFileWriter(const HashedFileWriter&) = delete;
-  HashedFileWriter& operator=(const HashedFileWriter&) = delete;
+  explicit HashedFileWriter(const std::filesystem::path& path) : out_(path, "Transgraph file") {}
   void put(const void* p, size_t n) {
     if (n == 0) return;
-    hash_ = fnv1a(static_cast<const unsigned char*>(p), n, hash_);
-    out_.write(static_cast<const char*>(p), static_cast<std::streamsize>(n));
-    size_ += n;
-    if (!out_) fail(path_, "cannot write the Transgraph file");
+    hash_ = fnv1a(p, n, hash_);
+    out_.write(p, n);
   }
   void pad8() {
     static const char kZeros[8] = {};
-    put(kZeros, (8 - size_ % 8) % 8);
+    put(kZeros, (8 - out_.bytes_written() % 8) % 8);
   }
   // magic | version | 0 | header bytes | header | padding.
   void head(const std::string& header) {
@@ -1316,24 +1345,22 @@ class HashedFileWriter {
     put(&header_len, 8);
     put(header.data(), header.size());
     pad8();
+    expected_bytes_ = file_bytes_by_header(json::parse(header), out_.bytes_written(), out_.target().string());
   }
   void commit() {
     const uint64_t sum = hash_;
-    out_.write(reinterpret_cast<const char*>(&sum), 8);
-    out_.close();
-    if (!out_) fail(path_, "cannot write the Transgraph file");
-    std::error_code ec;
-    std::filesystem::rename(tmp_, path_, ec);
-    if (ec) fail(path_, "cannot rename the Transgraph file into place: " + ec.message());
-    committed_ = true;
+    out_.write(&sum, 8);
+    out_.commit(expected_bytes_, [](const std::filesystem::path& temp) {
+      json h;
+      size_t off;
+      map_checked(temp, &h, &off);
+    });
   }
 
  private:
-  std::string path_, tmp_;
-  std::ofstream out_;
-  uint64_t hash_ = 1469598103934665603ull;
-  size_t size_ = 0;
-  bool committed_ = false;
+  AtomicFile out_;
+  uint64_t hash_ = kFnv1aSeed;
+  uint64_t expected_bytes_ = 0;
 };
 
 // The ns * nt sub-array records of a table, as stored (int32 k_lo, l_lo, nk, nl, int64 offset).
@@ -1694,9 +1721,11 @@ int32_t merge_transgraph_shards(const std::filesystem::path& out,
       if (static_cast<int64_t>(tb.owned_values.size()) != tb.value_count)
         fail(out_file, "transgraph merge: the shards' values do not add up to the table's");
       tb.values = tb.owned_values.data();
+      // om.values, not om.owned_values: a table of 8 MiB or more is moved onto huge pages
+      // (place_on_huge_pages) and its owned vector is emptied.
       const TransgraphTable om = relayout_transgraph(tb, TransgraphLayout::kOffsetMajor);
-      put_values(w, types[t], reinterpret_cast<const unsigned char*>(om.values), om.owned_values.size(), q[t][0],
-                 q[t][1]);
+      put_values(w, types[t], reinterpret_cast<const unsigned char*>(om.values), static_cast<size_t>(om.value_count),
+                 q[t][0], q[t][1]);
     } else {
       for (int32_t i = 0; i < N; ++i) {
         const ShardFile::Table& part = sf[static_cast<size_t>(by_index[static_cast<size_t>(i)])].tables[t];
@@ -1709,10 +1738,10 @@ int32_t merge_transgraph_shards(const std::filesystem::path& out,
   return N;
 }
 
-nlohmann::json read_transgraph_header(const std::filesystem::path& path) {
+nlohmann::json read_transgraph_header(const std::filesystem::path& path, bool verify_checksum) {
   json h;
   size_t off;
-  map_checked(path, &h, &off);
+  map_checked(path, &h, &off, nullptr, verify_checksum);
   return h;
 }
 

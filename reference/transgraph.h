@@ -432,9 +432,11 @@ Transgraph read_transgraph(const std::filesystem::path& path);
 // byte-identical to a single-machine build. Returns N.
 int32_t merge_transgraph_shards(const std::filesystem::path& out,
                                 const std::vector<std::filesystem::path>& shards);
-// The header JSON of a file (checked like read_transgraph; shard files too), for
-// `drrlab transgraph info`.
-nlohmann::json read_transgraph_header(const std::filesystem::path& path);
+// The header JSON of a file (complete or shard), for `drrlab transgraph info`. Checks the magic,
+// version and header, and the file's size against the size its header describes (a truncated
+// file is reported as truncated, naming both sizes); with verify_checksum also the checksum over
+// every byte (read_transgraph always verifies it).
+nlohmann::json read_transgraph_header(const std::filesystem::path& path, bool verify_checksum = true);
 // Refuses (naming the file) a Transgraph whose imager or volume geometry differs from the scene's.
 void check_transgraph_matches(const Transgraph& tg, const std::filesystem::path& file,
                               const std::vector<Imager>& imagers, const Volume& mu);

@@ -1,6 +1,7 @@
 # drrlab::core: the imaging model and everything every renderer shares.
 add_library(drrlab_core
   error.cpp
+  atomic_file.cpp
   imaging_model.cpp
   volume.cpp
   volume_io.cpp

@@ -25,6 +25,7 @@
 #include <utility>
 
 
+#include "atomic_file.h"
 #include "error.h"
 #include "opencv.h"
 
@@ -79,69 +80,41 @@ void check_image(const std::string& context, const Image& image) {
   }
 }
 
-// Checked up front so an unwritable destination gives a clear message instead of the
-// library's complaint about a temporary name the caller never chose.
-void check_output_folder(const fs::path& path) {
-  if (!path.has_filename()) fail(path.string(), "cannot write: no file name");
-  const fs::path folder = path.has_parent_path() ? path.parent_path() : fs::path(".");
-  std::error_code ec;
-  const fs::file_status st = fs::status(folder, ec);
-  if (!fs::exists(st)) fail(path.string(), "cannot write: folder " + folder.string() + " does not exist");
-  if (!fs::is_directory(st)) fail(path.string(), "cannot write: " + folder.string() + " is not a folder");
-}
+// An EXR encoded in memory, so that its bytes go through the checked writer (AtomicFile).
+// OpenEXR seeks back to fill in the offset tables, hence seekp within the buffer.
+class MemoryOStream : public Imf::OStream {
+ public:
+  explicit MemoryOStream(const std::string& name) : Imf::OStream(name.c_str()) {}
+  void write(const char c[], int n) override {
+    const size_t end = pos_ + static_cast<size_t>(n);
+    if (end > bytes_.size()) bytes_.resize(end);
+    std::memcpy(bytes_.data() + pos_, c, static_cast<size_t>(n));
+    pos_ = end;
+  }
+  uint64_t tellp() override { return pos_; }
+  void seekp(uint64_t pos) override { pos_ = static_cast<size_t>(pos); }
+  const std::string& bytes() const { return bytes_; }
 
-// Hidden, unique sibling of `path`: same folder so the rename cannot cross file systems.
-// The writers create the file themselves (so it gets the usual umask permissions); the
-// pid, a per-process counter and a random word make collisions practically impossible.
-fs::path temp_path_for(const fs::path& path, const std::string& suffix) {
-  static std::atomic<unsigned> counter{0};
-  std::random_device random;
-  char unique[64];
-  std::snprintf(unique, sizeof unique, "%ld-%u-%08x", static_cast<long>(::getpid()), counter++,
-                static_cast<unsigned>(random()));
-  const fs::path folder = path.has_parent_path() ? path.parent_path() : fs::path();
-  // Appended piecewise: GCC 12 reports a false -Wrestrict on `"." + std::string`. The
-  // file name is shortened so that a destination name near NAME_MAX still has a
-  // temporary sibling the file system accepts.
-  constexpr size_t kNameMax = 255;
-  const std::string base = path.filename().string();
-  const size_t room = kNameMax - std::min(kNameMax, 1 + 4 + std::strlen(unique) + suffix.size());
-  std::string name = ".";
-  name += base.substr(0, room);
-  name += ".tmp";
-  name += unique;
-  name += suffix;
-  return folder / name;
-}
+ private:
+  std::string bytes_;
+  size_t pos_ = 0;
+};
 
-void remove_quietly(const fs::path& path) {
-  std::error_code ec;
-  fs::remove(path, ec);
-}
-
-// Runs `write_to(temp)` and renames the temporary onto `path`: the destination is either
-// the complete new file or untouched. Any exception (drrlab, Iex, cv, std) removes the
-// temporary; foreign ones become a drrlab::Error naming `path`.
-template <class WriteTo>
-void write_atomically(const fs::path& path, const std::string& temp_suffix, const char* what,
-                      WriteTo&& write_to) {
+// Encodes with `encode()` (which returns the bytes), then writes them atomically: the
+// destination is either the complete new file or untouched. Foreign exceptions (Iex, cv, std)
+// become a drrlab::Error naming `path`.
+template <class Encode>
+void write_encoded(const fs::path& path, const char* what, Encode&& encode) {
   check_output_folder(path);
-  const fs::path temp = temp_path_for(path, temp_suffix);
+  std::string bytes;
   try {
-    write_to(temp);
-    std::error_code ec;
-    fs::rename(temp, path, ec);
-    if (ec) fail(path.string(), std::string("cannot write ") + what + ": rename failed: " + ec.message());
+    bytes = encode();
   } catch (const Error&) {
-    remove_quietly(temp);
     throw;
   } catch (const std::exception& e) {  // Iex::BaseExc and cv::Exception derive from it
-    remove_quietly(temp);
     fail(path.string(), std::string("cannot write ") + what + ": " + one_line(e.what()));
-  } catch (...) {
-    remove_quietly(temp);
-    fail(path.string(), std::string("cannot write ") + what + ": unknown error");
   }
+  write_file_atomically(path, bytes, what);
 }
 
 // Attributes the EXR format or the multi-part writer owns; a string attribute under one of
@@ -234,8 +207,10 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts) {
     headers.push_back(std::move(header));
   }
 
-  write_atomically(path, "", "EXR", [&](const fs::path& temp) {
-    Imf::MultiPartOutputFile file(temp.c_str(), headers.data(), static_cast<int>(headers.size()));
+  write_encoded(path, "EXR", [&] {
+    MemoryOStream stream(context);
+    {
+    Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
     for (size_t p = 0; p < parts.size(); ++p) {
       const Image& image = parts[p].image;
       // Converted one part at a time so peak memory stays near one part's float copy.
@@ -250,7 +225,9 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts) {
       out.setFrameBuffer(frame);
       out.writePixels(image.height);
     }
-  });  // the file is closed (offset tables written) before the rename inside
+    }  // the file object writes its offset tables when it goes
+    return stream.bytes();
+  });
 }
 
 std::vector<ExrPart> read_exr(const fs::path& path) {
@@ -395,9 +372,10 @@ void write_png_preview(const fs::path& path, const std::vector<double>& values, 
     }
   }
 
-  // cv::imwrite picks the codec from the extension, hence the temporary ends in .png.
-  write_atomically(path, ".png", "PNG", [&](const fs::path& temp) {
-    if (!cv::imwrite(temp.string(), image)) fail(context, "cannot write PNG: OpenCV could not write it");
+  write_encoded(path, "PNG", [&] {
+    std::vector<uchar> png;
+    if (!cv::imencode(".png", image, png)) fail(context, "cannot write PNG: OpenCV could not encode it");
+    return std::string(png.begin(), png.end());
   });
 }
 

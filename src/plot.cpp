@@ -10,6 +10,7 @@
 #include <system_error>
 
 
+#include "atomic_file.h"
 #include "error.h"
 #include "opencv.h"
 
@@ -200,16 +201,6 @@ void draw_axes(cv::Mat& img, const Axis& ax, const Axis& ay) {
   cv::rectangle(img, {kLeft, kTop}, {kRight, kBottom}, kBlack, 1);
 }
 
-// Hidden, unique sibling of `path` whose name still ends in .png (the codec choice).
-fs::path temp_sibling(const fs::path& path) {
-  static std::atomic<int> counter{0};
-  // Appended piecewise: GCC 12 warns (-Wrestrict, a false positive) on "." + std::string&&.
-  std::string name = ".";
-  name += path.filename().string();
-  name += ".tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter.fetch_add(1)) + ".png";
-  return path.parent_path() / name;
-}
-
 }  // namespace
 
 void write_plot_png(const fs::path& path, const std::string& title, const std::string& x_label,
@@ -309,27 +300,18 @@ void write_plot_png(const fs::path& path, const std::string& title, const std::s
   }
   if (!series.empty()) cv::rectangle(img, {lx - 10, kTop}, {kWidth - 8, ly - 8}, kMajorGrid, 1);
 
-  const fs::path temp = temp_sibling(path);
+  std::vector<uchar> png;
+  std::string why = "OpenCV could not encode it";
   bool ok = false;
-  std::string why = "OpenCV could not write it";
   try {
-    ok = cv::imwrite(temp.string(), img);
+    ok = cv::imencode(".png", img, png);
   } catch (const cv::Exception& e) {
     why = e.what();
     for (char& c : why)
       if (c == '\n') c = ' ';
   }
-  std::error_code ec;
-  if (!ok) {
-    fs::remove(temp, ec);
-    fail(ctx, "cannot write plot PNG: " + why);
-  }
-  fs::rename(temp, path, ec);
-  if (ec) {
-    std::error_code ignored;
-    fs::remove(temp, ignored);
-    fail(ctx, "cannot write plot PNG: rename failed: " + ec.message());
-  }
+  if (!ok) fail(ctx, "cannot write plot PNG: " + why);
+  write_file_atomically(path, std::string_view(reinterpret_cast<const char*>(png.data()), png.size()), "plot PNG");
 }
 
 RgbRaster read_png_rgb(const fs::path& path) {

@@ -26,6 +26,7 @@
 #include <string_view>
 #include <vector>
 
+#include "atomic_file.h"
 #include "error.h"
 #include "volume.h"
 
@@ -1187,52 +1188,10 @@ fs::path temporary_beside(const fs::path& target) {
                                  std::to_string(counter++));
 }
 
-// Writes to a hidden temporary beside the target and renames it into place on commit(), so a
-// reader never sees a half-written file; anything short of commit() removes the temporary.
-class AtomicOutput {
- public:
-  explicit AtomicOutput(const fs::path& target) : target_(target) {
-    temp_ = temporary_beside(target);
-    file_ = std::fopen(temp_.c_str(), "wb");
-    if (!file_) fail(target_.string(), "cannot create: " + errno_text());
-  }
-  ~AtomicOutput() {
-    if (file_) std::fclose(file_);
-    if (!committed_) {
-      std::error_code ec;
-      fs::remove(temp_, ec);
-    }
-  }
-  AtomicOutput(const AtomicOutput&) = delete;
-  AtomicOutput& operator=(const AtomicOutput&) = delete;
-
-  void write(const void* data, size_t n) {
-    if (n && std::fwrite(data, 1, n, file_) != n) fail(target_.string(), "write failed: " + errno_text());
-    bytes_ += static_cast<int64_t>(n);
-  }
-  void write(const std::string& s) { write(s.data(), s.size()); }
-  int64_t bytes() const { return bytes_; }
-  // Closes the temporary; rename() makes it visible. Split so two files can be closed (and any
-  // error seen) before either appears.
-  void close() {
-    const int rc = std::fclose(file_);
-    file_ = nullptr;
-    if (rc != 0) fail(target_.string(), "write failed: " + errno_text());
-  }
-  void rename() {
-    if (file_) close();
-    std::error_code ec;
-    fs::rename(temp_, target_, ec);
-    if (ec) fail(target_.string(), "cannot rename temporary file into place: " + ec.message());
-    committed_ = true;
-  }
-
- private:
-  fs::path target_;
-  fs::path temp_;
-  std::FILE* file_ = nullptr;
-  bool committed_ = false;
-  int64_t bytes_ = 0;
+// Every volume file goes through the one checked writer (src/atomic_file.h): whole or absent.
+struct AtomicOutput : AtomicFile {
+  explicit AtomicOutput(const fs::path& target) : AtomicFile(target, "volume file") {}
+  int64_t bytes() const { return static_cast<int64_t>(bytes_written()); }
 };
 
 using ByteSink = std::function<void(const unsigned char*, size_t)>;

@@ -20,6 +20,7 @@ function(drrlab_add_test module)
   gtest_discover_tests(${module}_test DISCOVERY_MODE PRE_TEST PROPERTIES LABELS "${ARGN}")
 endfunction()
 
+drrlab_add_test(atomic_file quick)
 drrlab_add_test(imaging_model quick)
 drrlab_add_test(volume quick)
 drrlab_add_test(image quick)

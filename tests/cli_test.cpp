@@ -318,5 +318,129 @@ TEST(CliAirAttenuation, BadSettingsAreOneLineErrors) {
                        dir, {"scene.json"});
 }
 
+
+// ---------------------------------------------------------------------------------
+// Writes that fail part-way (issue 10): a file-size limit and a full disk leave no file, and
+// the command says so in one line and exits 1. Stiff case: the disk fills during the write.
+// ---------------------------------------------------------------------------------
+
+// The phantom scene with a Transgraph section whose tables are ~3.7 MB each (7.5 MB file).
+json transgraph_scene(const fs::path& out_exr, const fs::path& table) {
+  json j = phantom_scene(out_exr.string());
+  j["imagers"].push_back(j["imagers"][0]);
+  j["imagers"][1]["name"] = "lat";
+  j["imagers"][1]["source"] = {-500, 0, 0};
+  j["imagers"][1]["detector"]["center"] = {300, 0, 0};
+  j["imagers"][1]["detector"]["u"] = {0, 1, 0};
+  j["transgraph"] = json::parse(R"({"nominal_pose": {"parameterization": "euler", "values": [0, 0, 0, 0, 0, 0]},
+    "pose_range": [[-2, 2], [-2, 2], [-2, 2], [-3, 3], [-3, 3], [-3, 3]],
+    "c0_spacing_mm": 1.0, "c1_spacing_mm": 0.01, "value_type": "float16"})");
+  j["render"] = {{"method", "transgraph"}, {"transgraph", table.string()}};
+  return j;
+}
+
+// A scratch folder holding a scene, its single build and its two shards.
+struct ShardFiles {
+  fs::path dir, scene, full, s0, s1;
+  ShardFiles() {
+    dir = test::scratch_dir();
+    full = dir / "full.tg";
+    s0 = dir / "s0.tgs";
+    s1 = dir / "s1.tgs";
+    scene = write_scene(dir, transgraph_scene(dir / "out.exr", full));
+    for (const auto& [out, shard] : {std::pair{full, std::string()}, {s0, " --shard 0/2"}, {s1, " --shard 1/2"}}) {
+      const auto r = run_cli("-q transgraph build " + scene.string() + " --out " + out.string() + shard);
+      EXPECT_EQ(r.exit_code, 0) << r.output;
+    }
+  }
+};
+
+TEST(CliWriteFailure, MergePastAFileSizeLimitLeavesNoFile) {
+  const ShardFiles f;
+  const auto out = f.dir / "out" / "merged.tg";
+  fs::create_directories(out.parent_path());
+  // ulimit -f counts 512-byte (sh) or 1024-byte (bash) blocks: at most 2 MiB of the 7.5 MB file.
+  const std::string cmd = std::string("ulimit -f 2048; \"") + DRRLAB_CLI + "\" transgraph merge " + out.string() +
+                          " " + f.s1.string() + " " + f.s0.string() + " 2>&1";
+  const auto limited = test::run_shell(cmd);
+  expect_clean_failure(limited, out.string() + ": cannot write the Transgraph file: File too large", out.parent_path(),
+                       {});
+  EXPECT_EQ(limited.exit_code, 1);
+  // Without the limit the same merge is whole and byte-identical to the single build.
+  const auto ok = run_cli("transgraph merge " + out.string() + " " + f.s1.string() + " " + f.s0.string());
+  EXPECT_EQ(ok.exit_code, 0) << ok.output;
+  EXPECT_TRUE(test::read_text(out) == test::read_text(f.full));
+}
+
+// A real full disk: a 2 MiB tmpfs (mounting needs root, which CI is).
+class TmpfsMount {
+ public:
+  TmpfsMount(const fs::path& at, const std::string& size) : at_(at) {
+    fs::create_directories(at);
+    mounted_ = test::run_shell("mount -t tmpfs -o size=" + size + " drrlab_test " + at.string() + " 2>&1").exit_code == 0;
+  }
+  ~TmpfsMount() {
+    if (mounted_) test::run_shell("umount " + at_.string() + " 2>&1");
+  }
+  bool mounted() const { return mounted_; }
+
+ private:
+  fs::path at_;
+  bool mounted_ = false;
+};
+
+TEST(CliWriteFailure, AFullDiskLeavesNoFileForTheTransgraphAndTheExr) {
+  const ShardFiles f;
+  const TmpfsMount disk(f.dir / "disk", "2m");
+  if (!disk.mounted()) GTEST_SKIP() << "cannot mount a tmpfs here (not root); the file-size-limit test covers it";
+  const auto merged = f.dir / "disk" / "merged.tg";
+  const auto r = run_cli("transgraph merge " + merged.string() + " " + f.s0.string() + " " + f.s1.string());
+  expect_clean_failure(r, merged.string() + ": cannot write the Transgraph file: No space left on device",
+                       f.dir / "disk", {});
+  EXPECT_EQ(r.exit_code, 1);
+  // The build prints its table sizes first; its error is the last line.
+  const auto build = run_cli("-q transgraph build " + f.scene.string() + " --out " + merged.string());
+  EXPECT_EQ(build.exit_code, 1) << build.output;
+  EXPECT_NE(build.output.rfind("drrlab: error: " + merged.string() + ": cannot write the Transgraph file: No space"),
+            std::string::npos)
+      << build.output;
+  EXPECT_TRUE(fs::is_empty(f.dir / "disk"));
+  // An EXR larger than the space left: fill the disk to a few KiB first.
+  test::write_text(f.dir / "disk" / "filler", std::string((2 << 20) - 6000, 'x'));
+  json j = transgraph_scene(f.dir / "disk" / "big.exr", f.full);
+  j["render"] = {{"method", "exact"}};
+  j["imagers"][0]["detector"]["pixels"] = {256, 256};
+  j["imagers"][1]["detector"]["pixels"] = {256, 256};
+  const auto drr = run_cli("-q drr " + write_scene(f.dir, j, "big.json").string());
+  expect_clean_failure(drr, "big.exr: cannot write the EXR: No space left on device", f.dir / "disk", {"filler"});
+}
+
+TEST(CliWriteFailure, InfoReportsATruncatedTransgraph) {
+  const ShardFiles f;
+  const std::string bytes = test::read_text(f.full);
+  for (const auto& [name, keep] : {std::pair{"cut.tg", bytes.size() / 3}, {"cut_shard.tgs", size_t{100000}}}) {
+    const auto cut = f.dir / name;
+    const std::string& from = std::string(name) == "cut.tg" ? bytes : test::read_text(f.s0);
+    test::write_text(cut, from.substr(0, keep));
+    const auto r = run_cli("transgraph info " + cut.string());
+    EXPECT_EQ(r.exit_code, 1) << r.output;
+    EXPECT_NE(r.output.find(cut.string() + ": truncated Transgraph file: " + std::to_string(keep) + " bytes"),
+              std::string::npos)
+        << r.output;
+    EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << r.output;
+  }
+  // --verify reads the checksum: a changed value byte passes the size check only.
+  std::string flipped = bytes;
+  flipped[bytes.size() / 2] ^= 1;
+  test::write_text(f.dir / "flipped.tg", flipped);
+  EXPECT_EQ(run_cli("transgraph info " + (f.dir / "flipped.tg").string()).exit_code, 0);
+  const auto v = run_cli("transgraph info --verify " + (f.dir / "flipped.tg").string());
+  EXPECT_EQ(v.exit_code, 1);
+  EXPECT_NE(v.output.find("checksum mismatch"), std::string::npos) << v.output;
+  const auto good = run_cli("transgraph info --verify " + f.full.string());
+  EXPECT_EQ(good.exit_code, 0) << good.output;
+  EXPECT_NE(good.output.find("checksum verified"), std::string::npos) << good.output;
+}
+
 }  // namespace
 }  // namespace drrlab

@@ -45,10 +45,9 @@ FpTrap::~FpTrap() {
   feenableexcept(saved_);
 }
 
-CommandResult run_cli(const std::string& args) {
+CommandResult run_shell(const std::string& command) {
   CommandResult result;
-  const std::string cmd = std::string("\"") + DRRLAB_CLI + "\" " + args + " 2>&1";
-  FILE* pipe = popen(cmd.c_str(), "r");
+  FILE* pipe = popen(command.c_str(), "r");
   if (!pipe) return result;
   char buffer[4096];
   size_t n;
@@ -56,6 +55,10 @@ CommandResult run_cli(const std::string& args) {
   const int status = pclose(pipe);
   result.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
   return result;
+}
+
+CommandResult run_cli(const std::string& args) {
+  return run_shell(std::string("\"") + DRRLAB_CLI + "\" " + args + " 2>&1");
 }
 
 void write_text(const std::filesystem::path& path, const std::string& text) {

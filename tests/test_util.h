@@ -43,6 +43,8 @@ struct CommandResult {
 };
 // Runs the drrlab CLI with the given argument string (shell-quoted by the caller).
 CommandResult run_cli(const std::string& args);
+// Runs a shell command line as it is (the caller redirects stderr if it wants it).
+CommandResult run_shell(const std::string& command);
 
 void write_text(const std::filesystem::path& path, const std::string& text);
 

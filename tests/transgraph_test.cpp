@@ -681,6 +681,87 @@ TEST(TransgraphShards, MergedShardsAreByteIdenticalToASingleBuild) {
     EXPECT_EQ(e.path().string().find(".tmp"), std::string::npos) << e.path();
 }
 
+// Issue 10's data loss: tables of 8 MiB and more are moved onto huge pages, and the merge wrote
+// the emptied vector of the re-laid-out table (0 values) instead of the table. Tables here are
+// ~11 MiB each (23 MB as float32), above that size, for every value type and layout, in 2 and 3
+// shards given out of order; the merge must be byte-identical to the single-machine build.
+class TransgraphShardsLarge : public ::testing::TestWithParam<std::tuple<std::string, std::string>> {};
+
+TEST_P(TransgraphShardsLarge, MergesAreByteIdenticalToASingleBuild) {
+  const auto& [value_type, layout] = GetParam();
+  const ShardScene sc;
+  TransgraphSettings st = sc.settings;
+  st.c0_spacing_mm = 1.0;
+  st.c1_spacing_mm = 0.005;
+  st.value_type = value_type;
+  st.layout = layout;
+  const auto dir = test::scratch_dir();
+  const auto single_file = dir / "single.tg";
+  {
+    const Transgraph single = sc.build(0, 0, &st);
+    for (const auto& tb : single.tables)
+      EXPECT_GT(tb.value_count * int64_t(sizeof(float)), int64_t{8} << 20) << "table below the failing size";
+    write_transgraph(single_file, single, sc.imagers, sc.mu);
+  }
+  const std::string single_bytes = test::read_text(single_file);
+  EXPECT_GT(single_bytes.size(), size_t{11} << 20);
+  for (const int32_t count : {2, 3}) {
+    SCOPED_TRACE("N = " + std::to_string(count));
+    auto files = sc.write_shards(dir, count, "n" + std::to_string(count) + "_", &st);
+    std::reverse(files.begin(), files.end());
+    const auto merged = dir / ("merged" + std::to_string(count) + ".tg");
+    EXPECT_EQ(merge_transgraph_shards(merged, files), count);
+    const std::string merged_bytes = test::read_text(merged);
+    ASSERT_EQ(merged_bytes.size(), single_bytes.size());
+    EXPECT_TRUE(merged_bytes == single_bytes) << "merged file differs from the single-machine build";
+    EXPECT_NO_THROW(read_transgraph(merged));
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(EveryValueTypeAndLayout, TransgraphShardsLarge,
+                         ::testing::Combine(::testing::Values("float32", "float16", "quantised16"),
+                                            ::testing::Values("offset-major", "blocked", "naive")),
+                         [](const auto& info) {
+                           std::string name = std::get<0>(info.param) + "_" + std::get<1>(info.param);
+                           for (char& c : name)
+                             if (c == '-') c = '_';
+                           return name;
+                         });
+
+// A truncated or altered file is reported as such by the header check (`transgraph info`): the
+// size against the header's, and the checksum with verify_checksum.
+TEST(TransgraphFile, TruncatedAndCorruptFilesAreReportedAsSuch) {
+  const ShardScene sc;
+  const auto dir = test::scratch_dir();
+  const auto full = dir / "full.tg";
+  write_transgraph(full, sc.build(), sc.imagers, sc.mu);
+  const auto shards = sc.write_shards(dir, 2);
+  for (const auto& good : {full, shards[0]}) {
+    SCOPED_TRACE(good.string());
+    const std::string bytes = test::read_text(good);
+    EXPECT_NO_THROW(read_transgraph_header(good, false));
+    EXPECT_NO_THROW(read_transgraph_header(good, true));
+    // Cut anywhere after the header (the merge bug cut after the sub-array records).
+    for (const size_t keep : {bytes.size() - 1, bytes.size() / 2, bytes.size() / 10}) {
+      const auto cut = dir / "cut.tg";
+      test::write_text(cut, bytes.substr(0, keep));
+      expect_error([&] { read_transgraph_header(cut, false); },
+                   {cut.string(), "truncated Transgraph file", std::to_string(keep) + " bytes",
+                    "its header describes " + std::to_string(bytes.size()) + " bytes"});
+    }
+    const auto longer = dir / "longer.tg";
+    test::write_text(longer, bytes + std::string(8, '\0'));
+    expect_error([&] { read_transgraph_header(longer, false); }, {longer.string(), "longer than"});
+    // One byte changed inside the values: the size is right, the checksum is not.
+    std::string flipped = bytes;
+    flipped[bytes.size() - 100] ^= 0x10;
+    const auto bad = dir / "flipped.tg";
+    test::write_text(bad, flipped);
+    EXPECT_NO_THROW(read_transgraph_header(bad, false));
+    expect_error([&] { read_transgraph_header(bad, true); }, {bad.string(), "checksum mismatch"});
+  }
+}
+
 TEST(TransgraphShards, BadShardSetsAreRefusedNamingTheFile) {
   const ShardScene sc;
   const auto dir = test::scratch_dir();

@@ -579,7 +579,7 @@ TEST(Writers, FailedRenameRemovesTemporaryAndNamesPath) {
   const fs::path dir = test::scratch_dir();
   fs::create_directories(dir / "v.nii");  // a folder where the file should go: rename must fail
   const Volume v = random_volume({2, 2, 2}, 1);
-  EXPECT_TRUE(fails_with([&] { write_nifti(dir / "v.nii", v); }, dir / "v.nii", "cannot rename"));
+  EXPECT_TRUE(fails_with([&] { write_nifti(dir / "v.nii", v); }, dir / "v.nii", "rename failed"));
   EXPECT_TRUE(fs::is_empty(dir / "v.nii"));
   expect_folder_holds(dir, {"v.nii"});
 }
@@ -588,7 +588,7 @@ TEST(Writers, MissingFolderNamesPath) {
   const fs::path dir = test::scratch_dir();
   const Volume v = random_volume({2, 2, 2}, 1);
   EXPECT_TRUE(fails_with([&] { write_metaimage(dir / "nope" / "v.mha", v); }, dir / "nope" / "v.mha",
-                         "cannot create"));
+                         "does not exist"));
   expect_folder_holds(dir, {});
 }
 

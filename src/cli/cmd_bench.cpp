@@ -40,6 +40,7 @@
 
 #include "reference/exact_caster.h"
 #include "reference/siddon.h"
+#include "src/atomic_file.h"
 #include "src/cli/commands.h"
 #include "src/error.h"
 #include "src/imaging_model.h"
@@ -144,29 +145,7 @@ std::string read_text_file(const fs::path& path) {
 }
 
 // Written beside the destination and renamed: the file is whole or absent.
-void write_text_atomic(const fs::path& path, const std::string& text) {
-  std::string name = ".";  // appended piecewise: GCC 12's -Wrestrict false positive on "." + string&&
-  name += path.filename().string();
-  name += ".tmp-" + std::to_string(getpid());
-  const fs::path temp = path.parent_path() / name;
-  {
-    std::ofstream out(temp, std::ios::binary | std::ios::trunc);
-    out << text;
-    out.close();
-    if (!out) {
-      std::error_code ignored;
-      fs::remove(temp, ignored);
-      fail(path.string(), "cannot write");
-    }
-  }
-  std::error_code ec;
-  fs::rename(temp, path, ec);
-  if (ec) {
-    std::error_code ignored;
-    fs::remove(temp, ignored);
-    fail(path.string(), "cannot write: rename failed: " + ec.message());
-  }
-}
+void write_text_atomic(const fs::path& path, const std::string& text) { write_file_atomically(path, text, "file"); }
 
 // The executable `name` on $PATH, or empty.
 fs::path find_on_path(const std::string& name) {

@@ -8,12 +8,14 @@
 #include <cstdio>
 #include <cstdlib>
 #include <fstream>
+#include <sstream>
 
 #include "reference/analytic.h"
 #include "reference/phantom.h"
 #include "reference/renderers.h"
 #include "src/cli/bench_common.h"
 #include "src/cli/commands.h"
+#include "src/atomic_file.h"
 #include "src/error.h"
 #include "src/plot.h"
 #include "src/scene.h"
@@ -211,7 +213,7 @@ void run_smooth(const SmoothOptions& opt, const Common& common) {
   std::printf("%-24s %-28s %-14s %8s %10s %12s %12s\n", "ct", "renderer", "channel", "step", "time_s", "rel_rms",
               "rel_max");
   const fs::path csv = out_dir / "bench_smooth.csv";
-  std::ofstream c(csv);
+  std::ostringstream c;
   c << "ct,renderer,channel,step,time_s,rel_rms,rel_max\n";
   for (const auto& r : rows) {
     std::printf("%-24s %-28s %-14s %8.4g %10.4f %12.3e %12.3e\n", r.ct.c_str(), r.renderer.c_str(),
@@ -219,6 +221,7 @@ void run_smooth(const SmoothOptions& opt, const Common& common) {
     c << r.ct << "," << r.renderer << "," << r.channel << "," << r.step << "," << r.seconds << "," << r.rel_rms << ","
       << r.rel_max << "\n";
   }
+  write_file_atomically(csv, c.str(), "CSV");
   write_plot_png(out_dir / "bench_smooth_U_error_vs_time.png",
                  "U: sampled vs exact trilinear, " + std::to_string(opt.size) + "^2",
                  "render time (s)", "relative RMS error (CTs: vs exact trilinear; phantom: vs analytic)", u_series,

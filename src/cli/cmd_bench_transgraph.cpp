@@ -16,6 +16,7 @@
 #include "reference/transgraph.h"
 #include "src/cli/bench_common.h"
 #include "src/cli/commands.h"
+#include "src/atomic_file.h"
 #include "src/error.h"
 #include "src/plot.h"
 #include "src/scene.h"
@@ -603,8 +604,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
   // CSV.
   const fs::path csv = out_dir / "bench_transgraph.csv";
   {
-    std::ofstream f(csv);
-    if (!f) fail(csv.string(), "cannot write the CSV");
+    std::ostringstream f;
     f << "ct,spacing_mult,value_type,ds_mm,dc_mm,samples,memory_mib,memory_untrimmed_mib,build_s,tg_U_s,"
          "tg_U_deriv_s,naive_layout_U_s,naive_layout_U_deriv_s,blocked_layout_U_s,float32_U_s,speedup32_vs_exact,"
          "speedup32_vs_exact_per_round,"
@@ -630,6 +630,7 @@ void run_bench_transgraph(const TransgraphBenchOptions& opt, const Common& commo
           << (n < r.d_max.size() ? num(r.d_max[n]) : "");
       f << "," << r.note << "\n";
     }
+    write_file_atomically(csv, f.str(), "CSV");
   }
 
   // Plots: error against memory and against render time, one series per case and quantity.

@@ -20,7 +20,7 @@ void add_transgraph_command(CLI::App& app, Common& common) {
     std::string scene, out, file, shard;
     std::vector<std::string> shards;
     double max_memory_gib = 4.0;
-    bool force = false;
+    bool force = false, verify = false;
   };
   auto args = std::make_shared<Args>();
   auto* build = cmd->add_subcommand("build", "Build one Transgraph per imager from the scene's \"transgraph\" section");
@@ -64,9 +64,16 @@ void add_transgraph_command(CLI::App& app, Common& common) {
     const int32_t n = merge_transgraph_shards(args->out, shards);
     std::printf("wrote %s (merged %d shards)\n", args->out.c_str(), n);
   });
-  auto* info = cmd->add_subcommand("info", "Print the header of a Transgraph file (after checking it)");
-  info->add_option("FILE", args->file, "Transgraph file")->required();
-  info->callback([args] { std::printf("%s\n", read_transgraph_header(args->file).dump(2).c_str()); });
+  auto* info = cmd->add_subcommand(
+      "info", "Print the header of a Transgraph file after checking its size against the header");
+  info->add_option("FILE", args->file, "Transgraph file (complete or shard)")->required();
+  info->add_flag("--verify", args->verify, "also verify the checksum over every byte (reads the whole file)");
+  info->callback([args] {
+    const auto h = read_transgraph_header(args->file, args->verify);
+    std::printf("%s\n", h.dump(2).c_str());
+    std::fprintf(stderr, "%s: size matches its header; checksum %s\n", args->file.c_str(),
+                 args->verify ? "verified" : "not read (--verify reads it)");
+  });
 }
 
 }  // namespace drrlab::cli

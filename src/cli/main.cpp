@@ -1,4 +1,5 @@
 // drrlab: ground-truth DRRs from CT. `drrlab --help` lists the subcommands.
+#include <csignal>
 #include <cstdio>
 #include <memory>
 
@@ -17,6 +18,9 @@ std::unique_ptr<tbb::global_control> apply_common(const Common& common) {
 }  // namespace drrlab::cli
 
 int main(int argc, char** argv) {
+  // A write past the file-size limit (ulimit -f) fails with EFBIG and is reported like a full
+  // disk, instead of SIGXFSZ killing the process with a core dump and a temporary left behind.
+  std::signal(SIGXFSZ, SIG_IGN);
   CLI::App app{"drrlab: golden digitally reconstructed radiographs (DRRs) from CT, and tools to check fast "
                "renderers against them"};
   app.set_version_flag("--version", std::string("drrlab ") + drrlab::kVersion);
