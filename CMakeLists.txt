@@ -24,7 +24,7 @@ add_subdirectory(src)
 add_subdirectory(reference)
 add_subdirectory(gl)
 add_subdirectory(calib)
-add_subdirectory(src/cli)
+add_subdirectory(src/app)
 
 if(DRRLAB_BUILD_TESTS)
   enable_testing()

@@ -1,14 +1,14 @@
-# drrlab::reference: the golden producers (exact voxel caster, analytic phantoms, ...).
+# drrlab::reference: the golden producers (exact voxel caster, trilinear integrator and its
+# fixed-step sampler, analytic phantom renderer), the Transgraph built from them (transgraph/),
+# the Siddon test oracle (oracle/), and their registration as render methods (methods.cpp).
 add_library(drrlab_reference
-  phantom.cpp
   exact_caster.cpp
   trilinear.cpp
-  renderers.cpp
   analytic.cpp
-  golden.cpp
-  siddon.cpp
-  transgraph.cpp
-  transgraph_fast.cpp
+  methods.cpp
+  oracle/siddon.cpp
+  transgraph/transgraph.cpp
+  transgraph/fast_lookup.cpp
 )
 add_library(drrlab::reference ALIAS drrlab_reference)
 target_link_libraries(drrlab_reference PUBLIC drrlab::core PRIVATE drrlab::warnings)

@@ -3,7 +3,7 @@
 
 #include <vector>
 
-#include "src/imaging_model.h"
+#include "core/imaging_model.h"
 
 namespace drrlab {
 

@@ -1,5 +1,5 @@
 // drrlab: the analytic renderer (render.method "analytic"): closed-form line integrals of an
-// ellipsoid phantom (reference/phantom.h) and their exact pose derivatives.
+// ellipsoid phantom (core/phantom.h) and their exact pose derivatives.
 //
 // Every pixel's ray is the world segment source -> pixel centre, mapped to CT by T_ct_w:
 //     a_ct = T_ct_w source_w,   b_ct = T_ct_w pixel_w.
@@ -20,8 +20,8 @@
 
 #include <string>
 
-#include "reference/phantom.h"
-#include "src/renderer.h"
+#include "core/phantom.h"
+#include "core/renderer.h"
 
 namespace drrlab {
 

@@ -1,12 +1,12 @@
-#include "exact_caster.h"
+#include "reference/exact_caster.h"
 
 
 #include <algorithm>
 #include <cmath>
 #include <limits>
 
-#include "src/error.h"
-#include "src/numerics.h"
+#include "core/error.h"
+#include "core/numerics.h"
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DRRLAB_EXACT_AVX512 1

@@ -28,8 +28,8 @@
 
 #include <Eigen/Geometry>
 
-#include "src/renderer.h"
-#include "src/volume.h"
+#include "core/renderer.h"
+#include "core/volume.h"
 
 namespace drrlab {
 

@@ -1,4 +1,4 @@
-#include "trilinear.h"
+#include "reference/trilinear.h"
 
 
 #include <algorithm>
@@ -6,8 +6,8 @@
 #include <limits>
 #include <string>
 
-#include "src/error.h"
-#include "src/numerics.h"
+#include "core/error.h"
+#include "core/numerics.h"
 
 namespace drrlab {
 

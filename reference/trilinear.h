@@ -98,8 +98,8 @@
 #include <cstdint>
 #include <vector>
 
-#include "src/renderer.h"
-#include "src/volume.h"
+#include "core/renderer.h"
+#include "core/volume.h"
 
 namespace drrlab {
 

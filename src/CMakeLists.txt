@@ -1,19 +1,27 @@
-# drrlab::core: the imaging model and everything every renderer shares.
+# drrlab::core, from src/: the imaging model and everything every renderer shares (src/core/),
+# and the scene pipeline over the renderer registry (src/pipeline/). The CLI (src/app/) is the
+# drrlab executable, built from src/app/CMakeLists.txt.
 add_library(drrlab_core
-  error.cpp
-  atomic_file.cpp
-  imaging_model.cpp
-  volume.cpp
-  volume_io.cpp
-  image.cpp
-  scene.cpp
-  strict_json.cpp
-  progress.cpp
-  plot.cpp
-  renderer.cpp
+  core/error.cpp
+  core/atomic_file.cpp
+  core/imaging_model.cpp
+  core/volume.cpp
+  core/volume_io.cpp
+  core/image.cpp
+  core/scene.cpp
+  core/strict_json.cpp
+  core/progress.cpp
+  core/renderer.cpp
+  core/renderer_registry.cpp
+  core/phantom.cpp
+  pipeline/pipeline.cpp
+  pipeline/golden.cpp
 )
 add_library(drrlab::core ALIAS drrlab_core)
+# Includes name their module: "core/volume.h", "pipeline/pipeline.h" (root src/), and
+# "reference/exact_caster.h", "tests/test_util.h" (root: the project).
 target_include_directories(drrlab_core PUBLIC
+  $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}/src>
   $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/generated>)
 target_link_libraries(drrlab_core

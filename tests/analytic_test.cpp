@@ -14,8 +14,8 @@
 #include <string>
 #include <vector>
 
-#include "reference/renderers.h"
-#include "src/imaging_model.h"
+#include "pipeline/pipeline.h"
+#include "core/imaging_model.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

@@ -4,7 +4,7 @@
 // a short count against the size a format expects, a read-back check that fails, a target
 // folder that does not exist, a target that is a folder, and an existing file that a failed
 // write must leave untouched.
-#include "src/atomic_file.h"
+#include "core/atomic_file.h"
 
 #include <gtest/gtest.h>
 #include <sys/resource.h>
@@ -13,7 +13,7 @@
 #include <filesystem>
 #include <string>
 
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

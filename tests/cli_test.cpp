@@ -7,8 +7,8 @@
 #include <limits>
 #include <nlohmann/json.hpp>
 
-#include "src/image.h"
-#include "src/volume.h"
+#include "core/image.h"
+#include "core/volume.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -360,7 +360,7 @@ TEST(CliWriteFailure, MergePastAFileSizeLimitLeavesNoFile) {
   const auto out = f.dir / "out" / "merged.tg";
   fs::create_directories(out.parent_path());
   // ulimit -f counts 512-byte (sh) or 1024-byte (bash) blocks: at most 2 MiB of the 7.5 MB file.
-  const std::string cmd = std::string("ulimit -f 2048; \"") + DRRLAB_CLI + "\" transgraph merge " + out.string() +
+  const std::string cmd = "ulimit -f 2048; \"" + test::cli_path().string() + "\" transgraph merge " + out.string() +
                           " " + f.s1.string() + " " + f.s0.string() + " 2>&1";
   const auto limited = test::run_shell(cmd);
   expect_clean_failure(limited, out.string() + ": cannot write the Transgraph file: File too large", out.parent_path(),

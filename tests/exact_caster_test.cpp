@@ -1,6 +1,7 @@
 // Tests of the exact Amanatides-Woo caster (reference/exact_caster.h) against an
 // independent Siddon-style reference, closed-form chords and the stiff cases of
 // ../shared/stiff-cases.md ("Exact voxel caster").
+#include "reference/analytic.h"
 #include "reference/exact_caster.h"
 
 #include <gtest/gtest.h>
@@ -12,11 +13,11 @@
 #include <random>
 #include <vector>
 
-#include "reference/phantom.h"
-#include "reference/siddon.h"
-#include "reference/renderers.h"
-#include "src/error.h"
-#include "src/volume.h"
+#include "core/phantom.h"
+#include "reference/oracle/siddon.h"
+#include "pipeline/pipeline.h"
+#include "core/error.h"
+#include "core/volume.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

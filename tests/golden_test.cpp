@@ -1,12 +1,12 @@
 // Golden files: every case of golden/manifest.json renders to within its tolerance,
 // its golden EXR matches the manifest's checksum, and the checker does notice drift.
-#include "reference/golden.h"
+#include "pipeline/golden.h"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -29,7 +29,7 @@ TEST(Golden, ManifestListsAnalyticPhantomScenesWithTolerances) {
 
 TEST(Golden, EveryCaseReproducesWithinTolerance) {
   const auto cases = read_golden_manifest(kManifest);
-  const auto scratch = std::filesystem::path(DRRLAB_CLI).parent_path() / "golden_failures";
+  const auto scratch = test::cli_path().parent_path() / "golden_failures";
   for (const auto& c : cases) {
     const GoldenCheck r = check_golden_case(c, kManifest.parent_path(), scratch);
     EXPECT_TRUE(r.passed) << c.name << ": " << r.message;

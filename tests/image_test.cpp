@@ -1,6 +1,6 @@
 // Tests for src/image: Image channels, EXR round trips and on-disk layout, atomic writes,
 // rejection of bad files, compare_images statistics and PNG previews.
-#include "src/image.h"
+#include "core/image.h"
 
 #include <gtest/gtest.h>
 #include <zlib.h>
@@ -18,13 +18,13 @@
 #include <string>
 #include <vector>
 
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 // The library links OpenCV privately, so its headers may not be visible here; the PNG is
 // then checked with the small independent decoder below only.
 #if __has_include(<opencv2/imgcodecs.hpp>)
-#include "src/opencv.h"
+#include "core/opencv.h"
 #define DRRLAB_TEST_HAVE_OPENCV 1
 #else
 #define DRRLAB_TEST_HAVE_OPENCV 0

@@ -2,7 +2,7 @@
 // closed forms of the seed, gimbal-lock and quaternion stiff cases, poses (p_ct = R (p_w - c)
 // + c + t), flat-panel pixel centres and the pinhole -> flat-panel conversion.
 // Every tolerance comparison is written as EXPECT_TRUE(err < tol) so that a NaN fails.
-#include "src/imaging_model.h"
+#include "core/imaging_model.h"
 
 #include <gtest/gtest.h>
 
@@ -13,7 +13,7 @@
 #include <string>
 #include <vector>
 
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

@@ -1,7 +1,7 @@
-// Tests of reference/phantom: closed-form ellipsoid chords (including the stiff thin-rod
+// Tests of core/phantom: closed-form ellipsoid chords (including the stiff thin-rod
 // and near-tangent cases under FP traps), the Kak-Slaney 3-D Shepp-Logan table, and the
 // exact-along-rows voxelisation.
-#include "reference/phantom.h"
+#include "core/phantom.h"
 
 #include <gtest/gtest.h>
 
@@ -12,8 +12,8 @@
 #include <string>
 #include <vector>
 
-#include "src/error.h"
-#include "src/imaging_model.h"
+#include "core/error.h"
+#include "core/imaging_model.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

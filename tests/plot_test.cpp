@@ -1,6 +1,6 @@
-// PNG plots (src/plot.h): written whole, readable, not blank, robust to values a log axis
+// PNG plots (app/bench/plot.h): written whole, readable, not blank, robust to values a log axis
 // cannot show, and failing with the path named.
-#include "src/plot.h"
+#include "app/bench/plot.h"
 
 #include <gtest/gtest.h>
 
@@ -12,13 +12,13 @@
 #include <tuple>
 #include <vector>
 
-#include "src/error.h"
-#include "test_util.h"
+#include "core/error.h"
+#include "tests/test_util.h"
 
 // The library links OpenCV privately, so its headers may not be visible here; the plot is
 // then read back through read_png_rgb (cv::imread inside the library) only.
 #if __has_include(<opencv2/imgcodecs.hpp>)
-#include "src/opencv.h"
+#include "core/opencv.h"
 #define DRRLAB_TEST_HAVE_OPENCV 1
 #else
 #define DRRLAB_TEST_HAVE_OPENCV 0

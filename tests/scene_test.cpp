@@ -1,7 +1,7 @@
 // Tests for src/scene: the scene-v1 example parses with its exact values, pinhole and
 // flat-panel imagers agree, phantom volumes, strictness (every error names the file and
 // the JSON path), output paths per pose and the built-in default scene.
-#include "src/scene.h"
+#include "core/scene.h"
 
 #include <gtest/gtest.h>
 
@@ -12,7 +12,7 @@
 #include <string>
 #include <vector>
 
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

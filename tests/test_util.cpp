@@ -1,4 +1,6 @@
-#include "test_util.h"
+#include "tests/test_util.h"
+
+#include "reference/methods.h"
 
 #include <cfenv>
 #include <cstdio>
@@ -7,6 +9,12 @@
 #include <sstream>
 
 namespace drrlab::test {
+
+namespace {
+// Every test executable renders through the registry, as the CLI does (app/main.cpp).
+const bool kMethodsRegistered = (register_reference_methods(), true);
+}  // namespace
+
 
 std::filesystem::path data_dir() {
   if (const char* env = std::getenv("DRRLAB_DATA_DIR"); env && *env) return env;
@@ -56,6 +64,8 @@ CommandResult run_shell(const std::string& command) {
   result.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
   return result;
 }
+
+std::filesystem::path cli_path() { return DRRLAB_CLI; }
 
 CommandResult run_cli(const std::string& args) {
   return run_shell(std::string("\"") + DRRLAB_CLI + "\" " + args + " 2>&1");

@@ -7,8 +7,8 @@
 #include <filesystem>
 #include <string>
 
-#include "reference/phantom.h"
-#include "src/imaging_model.h"
+#include "core/phantom.h"
+#include "core/imaging_model.h"
 
 namespace drrlab::test {
 
@@ -41,6 +41,8 @@ struct CommandResult {
   int exit_code = -1;
   std::string output;  // stdout and stderr together
 };
+// The drrlab executable of this build.
+std::filesystem::path cli_path();
 // Runs the drrlab CLI with the given argument string (shell-quoted by the caller).
 CommandResult run_cli(const std::string& args);
 // Runs a shell command line as it is (the caller redirects stderr if it wants it).

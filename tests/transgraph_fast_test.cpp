@@ -1,10 +1,10 @@
-// Tests of the Transgraph's float32 lookup (reference/transgraph_fast.h, render.precision "float32"):
+// Tests of the Transgraph's float32 lookup (reference/transgraph/fast_lookup.h, render.precision "float32"):
 // agreement with the float64 path for every value type, both of its paths (block and general),
 // masked tails, the stiff cases (axis-parallel rays, rays parallel to C0 and C1, a source inside the
 // support box, rays grazing it, poses outside the range), the support box's silhouettes that let blocks
 // skip the per-pixel box test, determinism and the scene setting.
 // The float64 path is the reference here: its own accuracy is tested in transgraph_test.cpp.
-#include "reference/transgraph_fast.h"
+#include "reference/transgraph/fast_lookup.h"
 
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
@@ -16,11 +16,11 @@
 #include <string>
 #include <vector>
 
-#include "reference/phantom.h"
-#include "reference/renderers.h"
-#include "reference/transgraph.h"
-#include "src/error.h"
-#include "src/scene.h"
+#include "core/phantom.h"
+#include "pipeline/pipeline.h"
+#include "reference/transgraph/transgraph.h"
+#include "core/error.h"
+#include "core/scene.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

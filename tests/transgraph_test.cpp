@@ -1,7 +1,7 @@
-// Tests of the Transgraph (reference/transgraph.h): quadrilinear interpolation and its
+// Tests of the Transgraph (reference/transgraph/transgraph.h): quadrilinear interpolation and its
 // derivatives, the end-to-end accuracy against the trilinear reference, validity outside
 // the stored region, edges of the active region and determinism.
-#include "reference/transgraph.h"
+#include "reference/transgraph/transgraph.h"
 
 #include <gtest/gtest.h>
 
@@ -17,12 +17,12 @@
 #include <vector>
 
 #include "reference/exact_caster.h"
-#include "reference/phantom.h"
-#include "reference/renderers.h"
-#include "src/image.h"
-#include "src/scene.h"
+#include "core/phantom.h"
+#include "pipeline/pipeline.h"
+#include "core/image.h"
+#include "core/scene.h"
 #include "reference/trilinear.h"
-#include "src/error.h"
+#include "core/error.h"
 #include "tests/test_util.h"
 
 namespace drrlab {

@@ -20,10 +20,10 @@
 #include <vector>
 
 #include "reference/exact_caster.h"
-#include "reference/renderers.h"
-#include "src/error.h"
-#include "src/scene.h"
-#include "src/volume.h"
+#include "pipeline/pipeline.h"
+#include "core/error.h"
+#include "core/scene.h"
+#include "core/volume.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -952,14 +952,14 @@ TEST(TrilinearTiming, Pelvis256Ap) {
 // ---------------------------------------------------------------------------------
 
 #include "reference/analytic.h"
-#include "reference/phantom.h"
+#include "core/phantom.h"
 
 namespace drrlab {
 namespace {
 
 // Impact parameter d of the line through a_ct and b_ct in the unit-sphere frame of `e`
 // (d < 1: the line crosses the ellipsoid; d = 1: tangent), computed here from the
-// ellipsoid's parameters with the convention of reference/phantom.h.
+// ellipsoid's parameters with the convention of core/phantom.h.
 double unit_frame_impact(const Ellipsoid& e, const Vec& a_ct, const Vec& b_ct) {
   const Eigen::Matrix3d R = rotation_euler_deg(e.rotation_deg.x(), e.rotation_deg.y(), e.rotation_deg.z());
   const Eigen::Matrix3d M = e.semi_axes_mm.cwiseInverse().asDiagonal() * R.transpose();

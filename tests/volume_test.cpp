@@ -3,7 +3,7 @@
 // Files are built byte by byte here (not with the writers under test) so each reader is checked
 // against the formats as specified, and every bad input is its own test with the phrase the
 // message must carry.
-#include "src/volume.h"
+#include "core/volume.h"
 
 #include <gtest/gtest.h>
 #include <zlib.h>
@@ -21,8 +21,8 @@
 #include <string>
 #include <vector>
 
-#include "src/error.h"
-#include "test_util.h"
+#include "core/error.h"
+#include "tests/test_util.h"
 
 namespace drrlab {
 namespace {

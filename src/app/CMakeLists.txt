@@ -1,0 +1,16 @@
+# The drrlab executable: the CLI (app/), its benchmarks (app/bench/) and their plots.
+add_executable(drrlab
+  main.cpp
+  cmd_drr.cpp
+  cmd_info.cpp
+  cmd_compare.cpp
+  cmd_golden.cpp
+  cmd_transgraph.cpp
+  bench/cmd_bench.cpp
+  bench/cmd_bench_smooth.cpp
+  bench/cmd_bench_transgraph.cpp
+  bench/plot.cpp
+)
+target_link_libraries(drrlab PRIVATE drrlab::reference drrlab::core drrlab::gl drrlab::calib
+                                     CLI11::CLI11 drrlab::warnings ${OpenCV_LIBS})
+target_include_directories(drrlab PRIVATE ${OpenCV_INCLUDE_DIRS})

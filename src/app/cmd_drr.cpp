@@ -1,0 +1,41 @@
+// drrlab drr [SCENE.json] [--out PATH]: render a scene (or the built-in phantom scene).
+#include <cstdio>
+#include <iostream>
+
+#include "pipeline/pipeline.h"
+#include "app/commands.h"
+#include "core/error.h"
+#include "core/scene.h"
+
+namespace drrlab::cli {
+
+void add_drr_command(CLI::App& app, Common& common) {
+  auto* cmd = app.add_subcommand("drr", "Render the DRRs of a scene file (scene-v1) into OpenEXR");
+  auto scene_path = std::make_shared<std::string>();
+  auto out = std::make_shared<std::string>();
+  auto print_scene = std::make_shared<bool>(false);
+  cmd->add_option("scene", *scene_path,
+                  "scene file (JSON, scene-v1); without one the built-in 3D Shepp-Logan scene is rendered");
+  cmd->add_option("--out,-o", *out, "output EXR path (overrides output.path)");
+  cmd->add_flag("--print-default-scene", *print_scene, "print the built-in scene's JSON and exit");
+  cmd->footer(
+      "Exit status 0 on success; on error one line on stderr naming the file and field, status 1, and no "
+      "output file.");
+  cmd->callback([&common, scene_path, out, print_scene] {
+    const auto guard = apply_common(common);
+    if (*print_scene) {
+      std::cout << default_scene_json().dump(2) << "\n";
+      return;
+    }
+    const Scene scene = scene_path->empty() ? parse_scene(default_scene_json(), "<built-in scene>")
+                                            : read_scene_file(*scene_path);
+    const SceneRenderReport r = render_scene(scene, *out, !common.quiet);
+    for (const auto& p : r.written) std::printf("wrote %s\n", p.string().c_str());
+    std::printf("method %s: %lld rays in %.4f s (%.3g rays/s)", scene.render.method.c_str(),
+                static_cast<long long>(r.rays), r.render_seconds, r.rays / std::max(r.render_seconds, 1e-12));
+    if (r.voxel_steps > 0) std::printf(", %.3g voxel steps/s", r.voxel_steps / std::max(r.render_seconds, 1e-12));
+    std::printf("; prepare %.3f s\n", r.prepare_seconds);
+  });
+}
+
+}  // namespace drrlab::cli

@@ -1,0 +1,36 @@
+#include "core/renderer_registry.h"
+
+#include "core/error.h"
+
+namespace drrlab {
+
+RendererRegistry& RendererRegistry::global() {
+  static RendererRegistry registry;
+  return registry;
+}
+
+void RendererRegistry::add(RenderMethod method) {
+  DRRLAB_CHECK(!method.name.empty() && method.make, "a render method needs a name and a factory");
+  DRRLAB_CHECK(find(method.name) == nullptr, "render method \"" + method.name + "\" registered twice");
+  methods_.push_back(std::move(method));
+}
+
+const RenderMethod* RendererRegistry::find(const std::string& name) const {
+  for (const auto& m : methods_)
+    if (m.name == name) return &m;
+  return nullptr;
+}
+
+std::vector<std::string> RendererRegistry::names() const {
+  std::vector<std::string> out;
+  for (const auto& m : methods_) out.push_back(m.name);
+  return out;
+}
+
+std::string RendererRegistry::names_text() const {
+  std::string out;
+  for (const auto& m : methods_) out += (out.empty() ? "" : ", ") + m.name;
+  return out;
+}
+
+}  // namespace drrlab

@@ -1,0 +1,67 @@
+// drrlab: the one table of render methods (render.method).
+//
+// Each method is one entry: its name, what it can give (its capabilities) and a factory that
+// prepares it for a scene. The scene parser (core/scene.cpp) and the pipeline
+// (pipeline/pipeline.cpp) both ask this table; nothing else lists method names. A module adds its
+// methods in its own registration function (reference/methods.cpp: exact, trilinear, sampled,
+// analytic, transgraph; gl/ behind DRRLAB_WITH_GL), which the application calls once at start
+// (app/main.cpp; the tests' test_util.cpp). Adding a method edits only its own module.
+#pragma once
+
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "core/phantom.h"
+#include "core/renderer.h"
+#include "core/volume.h"
+
+namespace drrlab {
+
+struct Scene;
+
+// What a scene images, loaded once: a mu volume (file read and HU->mu applied, or a
+// voxelised phantom) or an analytic phantom.
+struct SceneData {
+  std::optional<Volume> mu;
+  std::optional<EllipsoidPhantom> phantom;
+};
+
+struct MethodCapabilities {
+  enum class Input { kVoxels, kAnalyticPhantom };
+  Input input = Input::kVoxels;  // what it renders: a voxel volume, or the phantom's closed form
+  bool derivatives = false;      // dU/d(pose) channels (render.derivatives)
+  bool path_length = true;       // channel L (and so attenuation.mu_air_per_mm)
+  bool float32 = false;          // render.precision "float32"
+  // The render field naming a precomputed file the method reads ("transgraph": render.transgraph);
+  // empty when it needs none.
+  std::string needs_file_field;
+};
+
+struct RenderMethod {
+  std::string name;
+  std::string summary;  // one line, for --help and messages
+  MethodCapabilities capabilities;
+  // Why render.derivatives is refused (when !capabilities.derivatives), said to the user.
+  std::string no_derivatives_reason;
+  std::function<std::unique_ptr<Renderer>(const Scene&, const SceneData&)> make;
+};
+
+class RendererRegistry {
+ public:
+  // The process's table (empty until the modules register their methods).
+  static RendererRegistry& global();
+  // Adds a method; a second method of the same name is an internal error.
+  void add(RenderMethod method);
+  const RenderMethod* find(const std::string& name) const;
+  // The names in registration order, and as "a, b, c" for messages.
+  std::vector<std::string> names() const;
+  std::string names_text() const;
+
+ private:
+  std::vector<RenderMethod> methods_;
+};
+
+}  // namespace drrlab

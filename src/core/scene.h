@@ -1,0 +1,98 @@
+// drrlab: scene files (scene-v1, ../shared/scene-v1.md) parsed strictly.
+//
+// Every field of the contract is read exactly as written there; unknown fields and
+// missing required fields are errors naming the field's JSON path
+// ("scene.json: imagers[0].detector.u: ..."). Relative paths are relative to the
+// scene file. Additions beyond the contract (documented in the README):
+//   volume.supersampling        voxelisation supersampling per axis (default 4)
+//   volume.phantom: "shepp-logan" with volume.scale_mm (default 100) and
+//                   volume.density_scale_per_mm (default 0.02)
+//   render.channels             may list "U", "L" and "fluence"
+//   render.fluence              {"f0": 1.0, "r0_mm": 1000.0} for eq. 3.7
+//   output.preview              {"path": "a.png", "channel": "U", "window": [lo, hi]}
+//   attenuation.mu_air_per_mm   attenuation of air outside the volume (default 0, >= 0)
+#pragma once
+
+#include <array>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "core/imaging_model.h"
+#include "core/volume.h"
+
+namespace drrlab {
+
+struct EllipsoidSpec {
+  Vec3 center_mm = Vec3::Zero();
+  Vec3 semi_axes_mm = Vec3::Ones();
+  Vec3 rotation_deg = Vec3::Zero();
+  double density_per_mm = 0.0;
+};
+
+struct VolumeSpec {
+  // Exactly one of file / phantom.
+  std::filesystem::path file;  // resolved against the scene folder
+  bool is_phantom = false;
+  std::string phantom_name;  // "shepp-logan" or "ellipsoids"
+  std::vector<EllipsoidSpec> ellipsoids;
+  double scale_mm = 100.0;
+  double density_scale_per_mm = 0.02;
+  // Voxelisation of a phantom (both or neither).
+  bool voxelize = false;
+  std::array<int64_t, 3> voxels{0, 0, 0};
+  Vec3 extent_lo_mm = Vec3::Zero(), extent_hi_mm = Vec3::Zero();
+  int supersampling = 4;
+};
+
+struct RenderSpec {
+  std::string method = "exact";
+  bool derivatives = false;
+  std::vector<std::string> channels{"U"};
+  double step_voxels = 0.5;
+  // render.precision (addition): "float64" (default) or "float32", the per-pixel arithmetic of the
+  // Transgraph lookup (the only method with a float32 path; reference/transgraph/fast_lookup.h).
+  std::string precision = "float64";
+  std::filesystem::path transgraph;
+  double fluence_f0 = 1.0;
+  double fluence_r0_mm = 1000.0;
+  bool wants(const std::string& channel) const;
+};
+
+struct PreviewSpec {
+  std::filesystem::path path;
+  std::string channel = "U";
+  std::optional<std::pair<double, double>> window;
+};
+
+struct Scene {
+  std::filesystem::path file;  // the scene file ("<embedded>" for built-in scenes)
+  nlohmann::json json;         // as read (written into EXR headers)
+  VolumeSpec volume;
+  AttenuationModel attenuation = AttenuationModel::HU;
+  double mu_water_per_mm = 0.02;
+  // attenuation.mu_air_per_mm (addition, default 0): seed eq. 3.3, U += mu_air (|p3 - p0| - L) with L
+  // the renderer's path length inside the volume's support (pipeline/pipeline.h render_scene).
+  double mu_air_per_mm = 0.0;
+  std::vector<Imager> imagers;
+  std::vector<Pose> poses;
+  RenderSpec render;
+  std::filesystem::path output_path;
+  std::optional<PreviewSpec> preview;
+};
+
+// Parses and validates a scene. `file` is used for messages and to resolve relative
+// paths. Throws drrlab::Error "<file>: <json.path>: <what is wrong>".
+Scene parse_scene(const nlohmann::json& json, const std::filesystem::path& file);
+Scene read_scene_file(const std::filesystem::path& file);
+
+// The README's main job: the built-in 3D Shepp-Logan phantom rendered analytically
+// by an AP imager (source 1000 mm before the isocentre, detector 500 mm behind it).
+nlohmann::json default_scene_json();
+
+// Output path for pose index `pose` of `count`: ap.exr -> ap_0000.exr when count > 1.
+std::filesystem::path output_path_for_pose(const std::filesystem::path& path, size_t pose, size_t count);
+
+}  // namespace drrlab
