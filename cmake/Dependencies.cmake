@@ -1,4 +1,4 @@
-# All dependencies are Debian 12 packages (see README, "Dependencies").
+# All dependencies are Debian 12 packages (cmake/install-deps.sh; README, "What is written by hand, and why").
 find_package(Eigen3 3.4 REQUIRED CONFIG)
 find_package(TBB 2021 REQUIRED CONFIG)
 find_package(OpenEXR 3.1 REQUIRED CONFIG)
@@ -6,6 +6,7 @@ find_package(OpenCV 4.5 REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(nlohmann_json 3.10 REQUIRED CONFIG)
 find_package(CLI11 2.1 REQUIRED CONFIG)
 find_package(ZLIB REQUIRED)
+find_package(PNG REQUIRED)
 if(DRRLAB_BUILD_TESTS)
   find_package(GTest 1.12 REQUIRED CONFIG)
 endif()

@@ -6,12 +6,18 @@ add_library(drrlab_reference
   trilinear.cpp
   analytic.cpp
   methods.cpp
+  transgraph/methods.cpp
   oracle/siddon.cpp
-  transgraph/transgraph.cpp
+  transgraph/settings.cpp
+  transgraph/layout.cpp
+  transgraph/build.cpp
+  transgraph/render.cpp
+  transgraph/file.cpp
+  transgraph/shards.cpp
   transgraph/fast_lookup.cpp
 )
 add_library(drrlab::reference ALIAS drrlab_reference)
-target_link_libraries(drrlab_reference PUBLIC drrlab::core PRIVATE drrlab::warnings)
+target_link_libraries(drrlab_reference PUBLIC drrlab::core Imath::Imath PRIVATE drrlab::warnings)
 # The exact caster's scalar and AVX-512 paths must perform the same IEEE operations:
 # no fused multiply-add contraction (bit-identical pixels whichever path computes them).
 set_source_files_properties(exact_caster.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")

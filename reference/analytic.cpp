@@ -1,6 +1,5 @@
 #include "reference/analytic.h"
 
-
 #include <vector>
 
 #include "core/imaging_model.h"
@@ -36,7 +35,8 @@ void AnalyticRenderer::render_into(const Imager& imager, const Pose& pose, const
           Eigen::Vector3d grad_a, grad_b;
           const double u = phantom_.line_integral_gradient(a_ct, b_ct, grad_a, grad_b);
           if (U) (*U)[n] = u;
-          for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] = grad_a.dot(da_ct[k]) + grad_b.dot(J.dp_ct(k, p_w));
+          for (size_t k = 0; k < dU.size(); ++k)
+            (*dU[k])[n] = grad_a.dot(da_ct[k]) + grad_b.dot(J.dp_ct(k, p_w));
         } else if (U) {
           (*U)[n] = phantom_.line_integral(a_ct, b_ct);
         }

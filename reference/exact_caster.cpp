@@ -1,6 +1,5 @@
 #include "reference/exact_caster.h"
 
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -69,7 +68,9 @@ struct Walk {
   double dt[3];      // parameter step between crossings along each axis
 };
 
-inline double crossing(const Walk& w, int a, int64_t k) { return w.first[a] + static_cast<double>(k) * w.dt[a]; }
+inline double crossing(const Walk& w, int a, int64_t k) {
+  return w.first[a] + static_cast<double>(k) * w.dt[a];
+}
 
 // The Amanatides-Woo loop, organised around the major axis A (largest |d| in grid
 // units): the ray crosses the planes of A most often, so the loop runs over A's
@@ -255,7 +256,6 @@ bool setup_ray(const int64_t n[3], const Eigen::Vector3d& a_g, const Eigen::Vect
   return true;
 }
 
-
 // ---------------------------------------------------------------------------------
 // The slab traversal (the canonical order of the sums; used whenever it applies).
 //
@@ -319,16 +319,25 @@ double traverse_ray(const float* data, const RaySetup& r, bool* general) {
   bool bad = false;
   double sum;
   switch (r.major) {
-    case 0: sum = slab_traverse<0, 1, 2>(data, r.w, r.T, &bad); break;
-    case 1: sum = slab_traverse<1, 0, 2>(data, r.w, r.T, &bad); break;
-    default: sum = slab_traverse<2, 0, 1>(data, r.w, r.T, &bad); break;
+    case 0:
+      sum = slab_traverse<0, 1, 2>(data, r.w, r.T, &bad);
+      break;
+    case 1:
+      sum = slab_traverse<1, 0, 2>(data, r.w, r.T, &bad);
+      break;
+    default:
+      sum = slab_traverse<2, 0, 1>(data, r.w, r.T, &bad);
+      break;
   }
   if (!bad) return sum;
   *general = true;
   switch (r.major) {
-    case 0: return traverse<0, 1, 2>(data, r.w, 0.0, r.T);
-    case 1: return traverse<1, 0, 2>(data, r.w, 0.0, r.T);
-    default: return traverse<2, 0, 1>(data, r.w, 0.0, r.T);
+    case 0:
+      return traverse<0, 1, 2>(data, r.w, 0.0, r.T);
+    case 1:
+      return traverse<1, 0, 2>(data, r.w, 0.0, r.T);
+    default:
+      return traverse<2, 0, 1>(data, r.w, 0.0, r.T);
   }
 }
 
@@ -347,9 +356,10 @@ struct Packet {
 #pragma GCC diagnostic ignored "-Wuninitialized"
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 // slab_traverse for the eight lanes of a packet; bad (bit per lane) as there.
-__attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(const float* data, const Packet& p,
-                                                                                 double* sum_out,
-                                                                                 unsigned* bad_out) {
+__attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(const float* data,
+                                                                               const Packet& p,
+                                                                               double* sum_out,
+                                                                               unsigned* bad_out) {
   const __m512d zero = _mm512_setzero_pd(), one = _mm512_set1_pd(1.0), inf = _mm512_set1_pd(kInf);
   const __m512d fa = _mm512_load_pd(p.fa), fb = _mm512_load_pd(p.fb), fc = _mm512_load_pd(p.fc);
   const __m512d da = _mm512_load_pd(p.da), db = _mm512_load_pd(p.db), dc = _mm512_load_pd(p.dc);
@@ -369,7 +379,8 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
     const __m512d md = _mm512_set1_pd(m);
     const __mmask8 act = _mm512_cmp_pd_mask(md, na, _CMP_LE_OQ);
     const __mmask8 in_a = _mm512_cmp_pd_mask(md, na, _CMP_LT_OQ);
-    const __m512d s1 = _mm512_mask_blend_pd(in_a, T, _mm512_max_pd(_mm512_add_pd(fa, _mm512_mul_pd(md, da)), zero));
+    const __m512d s1 =
+        _mm512_mask_blend_pd(in_a, T, _mm512_max_pd(_mm512_add_pd(fa, _mm512_mul_pd(md, da)), zero));
     const __mmask8 hb = act & _mm512_cmp_pd_mask(tb, s1, _CMP_LT_OQ);
     const __mmask8 hc = act & _mm512_cmp_pd_mask(tc, s1, _CMP_LT_OQ);
     const __m512d x = _mm512_mask_blend_pd(hb, s1, tb), y = _mm512_mask_blend_pd(hc, s1, tc);
@@ -382,16 +393,16 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
     alignas(32) int32_t i0[8], i2[8];
     _mm256_store_si256(reinterpret_cast<__m256i*>(i0), _mm256_maskz_mov_epi32(act, lin));
     _mm256_store_si256(reinterpret_cast<__m256i*>(i2), _mm256_maskz_mov_epi32(act, vend));
-    const __m256 f0 = _mm256_setr_ps(data[i0[0]], data[i0[1]], data[i0[2]], data[i0[3]], data[i0[4]], data[i0[5]],
-                                     data[i0[6]], data[i0[7]]);
-    const __m256 f2 = _mm256_setr_ps(data[i2[0]], data[i2[1]], data[i2[2]], data[i2[3]], data[i2[4]], data[i2[5]],
-                                     data[i2[6]], data[i2[7]]);
+    const __m256 f0 = _mm256_setr_ps(data[i0[0]], data[i0[1]], data[i0[2]], data[i0[3]], data[i0[4]],
+                                     data[i0[5]], data[i0[6]], data[i0[7]]);
+    const __m256 f2 = _mm256_setr_ps(data[i2[0]], data[i2[1]], data[i2[2]], data[i2[3]], data[i2[4]],
+                                     data[i2[5]], data[i2[6]], data[i2[7]]);
     __m256 f1 = f2;
     if (hb & hc) {
       alignas(32) int32_t i1[8];
       _mm256_store_si256(reinterpret_cast<__m256i*>(i1), _mm256_maskz_mov_epi32(act, vmid));
-      f1 = _mm256_setr_ps(data[i1[0]], data[i1[1]], data[i1[2]], data[i1[3]], data[i1[4]], data[i1[5]], data[i1[6]],
-                          data[i1[7]]);
+      f1 = _mm256_setr_ps(data[i1[0]], data[i1[1]], data[i1[2]], data[i1[3]], data[i1[4]], data[i1[5]],
+                          data[i1[6]], data[i1[7]]);
     }
     const __m512d g0 = _mm512_cvtps_pd(f0), g1 = _mm512_cvtps_pd(f1), g2 = _mm512_cvtps_pd(f2);
     sum0 = _mm512_mask_add_pd(sum0, act, sum0, _mm512_mul_pd(g0, _mm512_sub_pd(m1, s0)));
@@ -421,7 +432,8 @@ DRRLAB_AVX512 __m512d clamp8(__m512d v, __m512d lo, __m512d hi) {
 }
 // floor, with -0 made +0 (as an integer converted to double).
 DRRLAB_AVX512 __m512d floor8(__m512d v) {
-  return _mm512_add_pd(_mm512_roundscale_pd(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC), _mm512_setzero_pd());
+  return _mm512_add_pd(_mm512_roundscale_pd(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC),
+                       _mm512_setzero_pd());
 }
 
 // setup_ray for eight rays from one source a_g (b = (bx, by, bz)[l], l < count), the same
@@ -499,7 +511,8 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) unsigned setup_packet(
     const __m512d sh = _mm512_add_pd(o[a], ph);
     const __m512d bb = _mm512_sub_pd(sh, o[a]);
     const __m512d sl = _mm512_add_pd(_mm512_sub_pd(o[a], _mm512_sub_pd(sh, bb)), _mm512_sub_pd(ph, bb));
-    e[a] = _mm512_mask_blend_pd(has_entry & static_cast<__mmask8>(~par[a]), o[a], _mm512_add_pd(sh, _mm512_add_pd(sl, pl)));
+    e[a] = _mm512_mask_blend_pd(has_entry & static_cast<__mmask8>(~par[a]), o[a],
+                                _mm512_add_pd(sh, _mm512_add_pd(sl, pl)));
     e[a] = _mm512_mask_blend_pd(is_e[a], e[a], P);
   }
   __m512d T = _mm512_sub_pd(one, t0);
@@ -520,42 +533,53 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) unsigned setup_packet(
     const __m512d hi1 = _mm512_add_pd(na[a], one), top = _mm512_sub_pd(na[a], one);
     const __m512d i = clamp8(floor8(clamp8(e[a], minus_one, hi1)), zero, top);
     idx[a] = _mm512_mask_blend_pd(up, floor8(o[a]), i);
-    first[a] = _mm512_mask_blend_pd(up, inf, _mm512_mul_pd(_mm512_sub_pd(_mm512_mask_add_pd(i, pos, i, one), e[a]), inv[a]));
+    first[a] = _mm512_mask_blend_pd(
+        up, inf, _mm512_mul_pd(_mm512_sub_pd(_mm512_mask_add_pd(i, pos, i, one), e[a]), inv[a]));
     dt[a] = _mm512_maskz_mov_pd(up, _mm512_andnot_pd(sign, inv[a]));
-    const __m512d last = clamp8(floor8(clamp8(_mm512_add_pd(e[a], _mm512_mul_pd(T, d[a])), minus_one, hi1)), zero, top);
+    const __m512d last =
+        clamp8(floor8(clamp8(_mm512_add_pd(e[a], _mm512_mul_pd(T, d[a])), minus_one, hi1)), zero, top);
     const __m512d room = _mm512_mask_blend_pd(pos, i, _mm512_sub_pd(top, i));
     __m512d c = clamp8(_mm512_mask_blend_pd(pos, _mm512_sub_pd(i, last), _mm512_sub_pd(last, i)), zero, room);
     for (;;) {
       const __m512d cm1 = _mm512_sub_pd(c, one);
-      const __mmask8 dec = up & _mm512_cmp_pd_mask(c, zero, _CMP_GT_OQ) &
-                           ~_mm512_cmp_pd_mask(_mm512_add_pd(first[a], _mm512_mul_pd(cm1, dt[a])), T, _CMP_LT_OQ);
+      const __mmask8 dec =
+          up & _mm512_cmp_pd_mask(c, zero, _CMP_GT_OQ) &
+          ~_mm512_cmp_pd_mask(_mm512_add_pd(first[a], _mm512_mul_pd(cm1, dt[a])), T, _CMP_LT_OQ);
       if (!dec) break;
       c = _mm512_mask_mov_pd(c, dec, cm1);
     }
     for (;;) {
-      const __mmask8 inc = up & _mm512_cmp_pd_mask(c, room, _CMP_LT_OQ) &
-                           _mm512_cmp_pd_mask(_mm512_add_pd(first[a], _mm512_mul_pd(c, dt[a])), T, _CMP_LT_OQ);
+      const __mmask8 inc =
+          up & _mm512_cmp_pd_mask(c, room, _CMP_LT_OQ) &
+          _mm512_cmp_pd_mask(_mm512_add_pd(first[a], _mm512_mul_pd(c, dt[a])), T, _CMP_LT_OQ);
       if (!inc) break;
       c = _mm512_mask_add_pd(c, inc, c, one);
     }
     cnt[a] = _mm512_maskz_mov_pd(up, c);
     const int32_t stride = static_cast<int32_t>(a == 0 ? 1 : (a == 1 ? n[0] : n[0] * n[1]));
-    dl[a] = _mm256_maskz_mov_epi32(up, _mm256_mask_blend_epi32(pos, _mm256_set1_epi32(-stride), _mm256_set1_epi32(stride)));
+    dl[a] = _mm256_maskz_mov_epi32(
+        up, _mm256_mask_blend_epi32(pos, _mm256_set1_epi32(-stride), _mm256_set1_epi32(stride)));
   }
-  const __m512d lin = _mm512_add_pd(idx[0], _mm512_mul_pd(na[0], _mm512_add_pd(idx[1], _mm512_mul_pd(na[1], idx[2]))));
+  const __m512d lin =
+      _mm512_add_pd(idx[0], _mm512_mul_pd(na[0], _mm512_add_pd(idx[1], _mm512_mul_pd(na[1], idx[2]))));
   _mm512_storeu_pd(T_out, T);
   _mm512_storeu_pd(steps, _mm512_add_pd(_mm512_add_pd(_mm512_add_pd(cnt[0], cnt[1]), cnt[2]), one));
 
   // Major axis: one for every hit lane, or the rays are set up one by one.
-  const __m512d ad0 = _mm512_andnot_pd(sign, d[0]), ad1 = _mm512_andnot_pd(sign, d[1]), ad2 = _mm512_andnot_pd(sign, d[2]);
+  const __m512d ad0 = _mm512_andnot_pd(sign, d[0]), ad1 = _mm512_andnot_pd(sign, d[1]),
+                ad2 = _mm512_andnot_pd(sign, d[2]);
   const __mmask8 m0 = _mm512_cmp_pd_mask(ad0, ad1, _CMP_GE_OQ) & _mm512_cmp_pd_mask(ad0, ad2, _CMP_GE_OQ);
   const __mmask8 m1 = static_cast<__mmask8>(~m0) & _mm512_cmp_pd_mask(ad1, ad2, _CMP_GE_OQ);
   const __mmask8 m2 = static_cast<__mmask8>(~(m0 | m1));
   int M;
-  if ((m0 & ok) == ok) M = 0;
-  else if ((m1 & ok) == ok) M = 1;
-  else if ((m2 & ok) == ok) M = 2;
-  else return ok;
+  if ((m0 & ok) == ok)
+    M = 0;
+  else if ((m1 & ok) == ok)
+    M = 1;
+  else if ((m2 & ok) == ok)
+    M = 2;
+  else
+    return ok;
   *major = M;
   static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
   const int A = kAxes[M][0], B = kAxes[M][1], C = kAxes[M][2];
@@ -598,9 +622,15 @@ RayIntegral ExactCaster::integrate_grid(const Eigen::Vector3d& a_g, const Eigen:
   } else {  // one ray at a time: the branchy general loop is the faster scalar code
     out.general = true;
     switch (r.major) {
-      case 0: out.U = traverse<0, 1, 2>(mu_.data.data(), r.w, 0.0, r.T); break;
-      case 1: out.U = traverse<1, 0, 2>(mu_.data.data(), r.w, 0.0, r.T); break;
-      default: out.U = traverse<2, 0, 1>(mu_.data.data(), r.w, 0.0, r.T); break;
+      case 0:
+        out.U = traverse<0, 1, 2>(mu_.data.data(), r.w, 0.0, r.T);
+        break;
+      case 1:
+        out.U = traverse<1, 0, 2>(mu_.data.data(), r.w, 0.0, r.T);
+        break;
+      default:
+        out.U = traverse<2, 0, 1>(mu_.data.data(), r.w, 0.0, r.T);
+        break;
     }
     out.U *= length_w_mm;
   }
@@ -652,8 +682,8 @@ void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen:
   for (int l = 0; l < count; ++l) out[l] = integrate_grid(a_g, b_g[l], length_w_mm[l]);
 }
 
-void ExactCaster::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& image,
-                              RenderStats* stats) const {
+void ExactCaster::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                              Image& image, RenderStats* stats) const {
   if (request.derivatives)
     fail("render.derivatives",
          "the exact caster integrates a piecewise-constant field, whose pose derivative is a distribution "

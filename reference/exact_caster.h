@@ -34,10 +34,10 @@
 namespace drrlab {
 
 struct RayIntegral {
-  double U = 0.0;       // line integral of mu (mu * mm)
-  double L_mm = 0.0;    // length of the segment inside the volume box
-  int64_t steps = 0;    // voxels visited
-  bool general = false; // integrated by the general loop (two minor crossings tied into one slab)
+  double U = 0.0;        // line integral of mu (mu * mm)
+  double L_mm = 0.0;     // length of the segment inside the volume box
+  int64_t steps = 0;     // voxels visited
+  bool general = false;  // integrated by the general loop (two minor crossings tied into one slab)
 };
 
 class ExactCaster : public Renderer {
@@ -51,14 +51,16 @@ class ExactCaster : public Renderer {
   // World -> grid frame for a pose.
   Eigen::Affine3d T_grid_w(const Pose& pose) const;
   // One segment a -> b, both in the grid frame; length_w_mm = |b - a| in world mm.
-  RayIntegral integrate_grid(const Eigen::Vector3d& a_g, const Eigen::Vector3d& b_g, double length_w_mm) const;
+  RayIntegral integrate_grid(const Eigen::Vector3d& a_g, const Eigen::Vector3d& b_g,
+                             double length_w_mm) const;
   // One world segment at a pose.
-  RayIntegral integrate(const Eigen::Affine3d& T_grid_w, const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w) const;
+  RayIntegral integrate(const Eigen::Affine3d& T_grid_w, const Eigen::Vector3d& a_w,
+                        const Eigen::Vector3d& b_w) const;
   // Up to kPacketSize segments a_g -> b_g[l] from one source (grid frame): the same values,
   // bit for bit, as integrate_grid for each (render() uses this).
   static constexpr int kPacketSize = 8;
-  void integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen::Vector3d* b_g, const double* length_w_mm,
-                             int count, RayIntegral* out) const;
+  void integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen::Vector3d* b_g,
+                             const double* length_w_mm, int count, RayIntegral* out) const;
   // Two traversals give the same integral up to the order of the sums (~1e-16 relative):
   //   SIMD (default where the CPU has AVX-512F/VL/DQ and the volume has < 2^31 voxels): the
   //     slab traversal, eight rays at a time (set-up and traversal), and its one-ray copy in

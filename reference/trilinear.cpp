@@ -1,6 +1,5 @@
 #include "reference/trilinear.h"
 
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -484,10 +483,11 @@ namespace {
 RayOut sampler_ray(const TrilinearField& field, const TrilinearField::Frame& fr, const Eigen::Vector3d& a_c,
                    const Eigen::Vector3d& a_w, const Eigen::Vector3d& b_w, bool derivatives, double step_mm,
                    int64_t max_samples) {
-  return smooth_ray(field, fr, a_c, a_w, b_w, derivatives, [&](const Clipped& c, double length_w_mm, Moments& s) {
-    return derivatives ? sample_ray<true>(field, c, length_w_mm, step_mm, max_samples, s)
-                       : sample_ray<false>(field, c, length_w_mm, step_mm, max_samples, s);
-  });
+  return smooth_ray(field, fr, a_c, a_w, b_w, derivatives,
+                    [&](const Clipped& c, double length_w_mm, Moments& s) {
+                      return derivatives ? sample_ray<true>(field, c, length_w_mm, step_mm, max_samples, s)
+                                         : sample_ray<false>(field, c, length_w_mm, step_mm, max_samples, s);
+                    });
 }
 
 }  // namespace
@@ -499,7 +499,8 @@ void FixedStepSampler::render_into(const Imager& imager, const Pose& pose, const
   render_image(
       imager, pose, request, stats,
       [&](const Eigen::Vector3d& p_w) {
-        return sampler_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives, step_mm_, max_samples_);
+        return sampler_ray(field_, fr, a_c, imager.source_w_mm, p_w, request.derivatives, step_mm_,
+                           max_samples_);
       },
       out);
 }

@@ -6,7 +6,11 @@ add_library(drrlab_core
   core/atomic_file.cpp
   core/imaging_model.cpp
   core/volume.cpp
-  core/volume_io.cpp
+  core/volume_io/byte_io.cpp
+  core/volume_io/nifti.cpp
+  core/volume_io/metaimage.cpp
+  core/volume_io/nrrd.cpp
+  core/volume_io/volume_io.cpp
   core/image.cpp
   core/scene.cpp
   core/strict_json.cpp
@@ -14,6 +18,8 @@ add_library(drrlab_core
   core/renderer.cpp
   core/renderer_registry.cpp
   core/phantom.cpp
+  core/png.cpp
+  core/gradient_check.cpp
   pipeline/pipeline.cpp
   pipeline/golden.cpp
 )
@@ -26,5 +32,4 @@ target_include_directories(drrlab_core PUBLIC
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/generated>)
 target_link_libraries(drrlab_core
   PUBLIC Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json drrlab::fp
-  PRIVATE OpenEXR::OpenEXR ${OpenCV_LIBS} ZLIB::ZLIB drrlab::warnings)
-target_include_directories(drrlab_core PRIVATE ${OpenCV_INCLUDE_DIRS})
+  PRIVATE OpenEXR::OpenEXR PNG::PNG ZLIB::ZLIB drrlab::warnings)

@@ -14,8 +14,9 @@
 #include <string>
 #include <vector>
 
-#include "pipeline/pipeline.h"
+#include "core/gradient_check.h"
 #include "core/imaging_model.h"
+#include "pipeline/pipeline.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -23,26 +24,19 @@ namespace {
 
 using Vec = Eigen::Vector3d;
 
-using test::make;  // an Ellipsoid from centre, semi-axes, density, rotation (tests/test_util.h)
+// From tests/test_util.h: an Ellipsoid from centre, semi-axes, density, rotation; poses from
+// their values and rotation centre; the AP imager (source 1 m before the origin, detector 0.5 m
+// behind it: magnification 1.5).
+using test::ap_imager;
+using test::euler_pose;
+using test::make;
+using test::quaternion_pose;
 
 // A few overlapping rotated ellipsoids (one negative density) around (5, -10, 15).
 EllipsoidPhantom rotated_set() {
   return EllipsoidPhantom({make(Vec(5, -10, 15), Vec(45, 25, 35), 0.02, Vec(30, -20, 75)),
                            make(Vec(-15, 5, 0), Vec(20, 30, 15), -0.01, Vec(-50, 10, 5)),
                            make(Vec(20, 15, -10), Vec(12, 12, 30), 0.05, Vec(0, 80, -35))});
-}
-
-// AP view: source 1 m before the origin, detector 0.5 m behind it (magnification 1.5).
-Imager ap_imager(int pixels, double pitch_mm) {
-  Imager im;
-  im.name = "ap";
-  im.source_w_mm = Vec(0, -1000, 0);
-  im.center_w_mm = Vec(0, 500, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = im.rows = pixels;
-  im.du_mm = im.dv_mm = pitch_mm;
-  return im;
 }
 
 // One pixel whose ray runs exactly source -> pixel.
@@ -56,22 +50,6 @@ Imager single_ray(const Vec& source, const Vec& pixel) {
   im.v_w = dir.cross(im.u_w);
   im.cols = im.rows = 1;
   return im;
-}
-
-Pose euler(std::vector<double> v, const Vec& center = Vec::Zero()) {
-  Pose p;
-  p.parameterization = PoseParameterization::Euler;
-  p.values = std::move(v);
-  p.center_w_mm = center;
-  return p;
-}
-
-Pose quaternion(std::vector<double> v, const Vec& center = Vec::Zero()) {
-  Pose p;
-  p.parameterization = PoseParameterization::Quaternion;
-  p.values = std::move(v);
-  p.center_w_mm = center;
-  return p;
 }
 
 RenderRequest with_derivatives() {
@@ -89,7 +67,7 @@ std::string num(double v) {
 }
 
 // ---------------------------------------------------------------------------------
-// Finite-difference checker (Ceres' GradientChecker in spirit)
+// Finite differences (core/gradient_check.h)
 // ---------------------------------------------------------------------------------
 
 // Unit-frame impact distance of the CT segment a -> b for one ellipsoid, computed here
@@ -120,60 +98,31 @@ std::vector<char> far_from_silhouettes(const EllipsoidPhantom& ph, const Imager&
   return keep;
 }
 
-struct ChannelError {
-  std::string name;
-  double rel_rms = 0, rel_max = 0, fd_rms = 0;
-};
-
-// Per channel: relative RMS sqrt(sum (an - fd)^2 / sum fd^2) and max |an - fd| / max |fd| over
-// the kept pixels; fd is the Richardson extrapolation (4 D(h/2) - D(h)) / 3 of central
-// differences of the analytic U (error O(h^4)). Steps: 1e-3 mm, 1e-3 deg, 1e-5 |q|.
-std::vector<ChannelError> fd_errors(const EllipsoidPhantom& ph, const Imager& im, const Pose& pose,
-                                    const std::string& label, double margin = 0.05) {
-  const AnalyticRenderer renderer(ph);
-  const Image an = renderer.render(im, pose, with_derivatives());
-  const std::vector<char> keep = far_from_silhouettes(ph, im, pose, margin);
-  const size_t kept = static_cast<size_t>(std::count(keep.begin(), keep.end(), 1));
+// Richardson-extrapolated central differences of the analytic U against the analytic channels
+// on the pixels far from silhouettes (tests/test_util.h, core/gradient_check.h), relative to the
+// numeric derivative: rel_rms = |an - fd|_2 / |fd|_2, rel_max = max |an - fd| / max |fd|.
+// Steps: 1e-3 mm, 1e-3 deg, 1e-5 |q|.
+GradientCheckReport fd_check(const EllipsoidPhantom& ph, const Imager& im, const Pose& pose,
+                             const std::string& label, double margin = 0.05) {
   const bool quat = pose.parameterization == PoseParameterization::Quaternion;
   const double qn = quat ? scaled_norm4(pose.values[3], pose.values[4], pose.values[5], pose.values[6]) : 1.0;
-  std::vector<ChannelError> out;
-  for (size_t n = 0; n < pose.values.size(); ++n) {
-    const double h = n < 3 ? 1e-3 : (quat ? 1e-5 * qn : 1e-3);
-    const auto U_at = [&](double step) {
-      Pose p = pose;
-      p.values[n] += step;
-      return renderer.render(im, p, RenderRequest{}).channel("U");
-    };
-    const auto up = U_at(h), um = U_at(-h), up2 = U_at(0.5 * h), um2 = U_at(-0.5 * h);
-    const std::vector<double>& got = an.channel(channel(pose, n));
-    double se = 0, sf = 0, emax = 0, fmax = 0;
-    for (size_t k = 0; k < got.size(); ++k) {
-      if (!keep[k]) continue;
-      const double d1 = (up[k] - um[k]) / (2.0 * h), d2 = (up2[k] - um2[k]) / h;
-      const double fd = (4.0 * d2 - d1) / 3.0;
-      const double e = got[k] - fd;
-      se += e * e;
-      sf += fd * fd;
-      emax = std::max(emax, std::abs(e));
-      fmax = std::max(fmax, std::abs(fd));
-    }
-    ChannelError ce;
-    ce.name = channel(pose, n);
-    ce.rel_rms = std::sqrt(se / sf);  // NaN or inf (and so a failure) if the channel is all 0
-    ce.rel_max = emax / fmax;
-    ce.fd_rms = std::sqrt(sf / static_cast<double>(kept));
-    std::printf("%-28s %-6s rel RMS %.3e  rel max %.3e  (FD RMS %.3e, %zu of %zu pixels kept)\n",
-                label.c_str(), ce.name.c_str(), ce.rel_rms, ce.rel_max, ce.fd_rms, kept, keep.size());
-    out.push_back(ce);
-  }
-  return out;
+  GradientCheckOptions options;
+  options.label = label;
+  options.mask = far_from_silhouettes(ph, im, pose, margin);
+  return test::check_pose_derivatives(AnalyticRenderer(ph), im, pose,
+                                      test::pose_steps(pose, 1e-3, 1e-3, 1e-5 * qn), options);
 }
 
 void expect_fd_match(const EllipsoidPhantom& ph, const Imager& im, const Pose& pose,
                      const std::string& label) {
-  for (const ChannelError& ce : fd_errors(ph, im, pose, label)) {
-    EXPECT_TRUE(ce.rel_rms <= 1e-6) << label << " " << ce.name << ": relative RMS " << ce.rel_rms;
-    EXPECT_TRUE(ce.rel_max <= 1e-5) << label << " " << ce.name << ": relative max " << ce.rel_max;
+  const GradientCheckReport report = fd_check(ph, im, pose, label);
+  for (const GradientCheckRow& row : report.rows) {
+    EXPECT_GT(row.scale, 0.0) << label << " " << row.name
+                              << ": the numeric derivative is 0 on every kept pixel";
+    EXPECT_TRUE(row.rel_rms <= 1e-6) << label << " " << row.name << ": relative RMS " << row.rel_rms << "\n"
+                                     << report.to_string();
+    EXPECT_TRUE(row.rel_max <= 1e-5) << label << " " << row.name << ": relative max " << row.rel_max << "\n"
+                                     << report.to_string();
   }
 }
 
@@ -183,10 +132,11 @@ void expect_fd_match(const EllipsoidPhantom& ph, const Imager& im, const Pose& p
 
 TEST(AnalyticRenderer, ChannelsInOrderAndUUnchangedByDerivatives) {
   const EllipsoidPhantom ph = rotated_set();
-  const Imager im = ap_imager(24, 6.0);
+  const Imager im = ap_imager(24, 24, 6.0);
   const AnalyticRenderer renderer(ph);
   EXPECT_EQ(renderer.method(), "analytic");
-  for (const Pose& pose : {euler({3, -2, 5, 10, -20, 30}), quaternion({3, -2, 5, 0.9, 0.2, -0.3, 0.25})}) {
+  for (const Pose& pose :
+       {euler_pose({3, -2, 5, 10, -20, 30}), quaternion_pose({3, -2, 5, 0.9, 0.2, -0.3, 0.25})}) {
     RenderRequest plain;
     plain.want_L = true;
     RenderRequest full = plain;
@@ -213,18 +163,18 @@ TEST(AnalyticRenderer, ChannelsInOrderAndUUnchangedByDerivatives) {
 
 TEST(AnalyticDerivatives, RotatedEllipsoidsMatchFiniteDifferences) {
   const EllipsoidPhantom ph = rotated_set();
-  const Imager im = ap_imager(48, 4.0);
+  const Imager im = ap_imager(48, 48, 4.0);
   const Vec c(5, -10, 15);
-  expect_fd_match(ph, im, euler({3, -2, 5, 10, -20, 30}, c), "ellipsoids euler");
-  expect_fd_match(ph, im, quaternion({3, -2, 5, 0.9, 0.2, -0.3, 0.25}, c), "ellipsoids quaternion");
+  expect_fd_match(ph, im, euler_pose({3, -2, 5, 10, -20, 30}, c), "ellipsoids euler");
+  expect_fd_match(ph, im, quaternion_pose({3, -2, 5, 0.9, 0.2, -0.3, 0.25}, c), "ellipsoids quaternion");
 }
 
 TEST(AnalyticDerivatives, SheppLoganMatchesFiniteDifferences) {
   const EllipsoidPhantom ph = EllipsoidPhantom::shepp_logan_3d(100.0, 0.02);
-  const Imager im = ap_imager(64, 5.0);
+  const Imager im = ap_imager(64, 64, 5.0);
   const Vec c(2, 30, -10);
-  expect_fd_match(ph, im, euler({-4, 6, 2.5, -7, 12, 25}, c), "shepp-logan euler");
-  expect_fd_match(ph, im, quaternion({-4, 6, 2.5, 0.95, -0.1, 0.15, 0.2}, c), "shepp-logan quaternion");
+  expect_fd_match(ph, im, euler_pose({-4, 6, 2.5, -7, 12, 25}, c), "shepp-logan euler");
+  expect_fd_match(ph, im, quaternion_pose({-4, 6, 2.5, 0.95, -0.1, 0.15, 0.2}, c), "shepp-logan quaternion");
 }
 
 // ---------------------------------------------------------------------------------
@@ -239,11 +189,11 @@ TEST(AnalyticDerivatives, TranslatedSphereClosedForm) {
   const double r = 20.0, mu = 0.02;
   const Vec c_ct(10, 0, -5);
   const EllipsoidPhantom ph({make(c_ct, Vec::Constant(r), mu)});
-  const Imager im = ap_imager(40, 1.5);
+  const Imager im = ap_imager(40, 40, 1.5);
   const AnalyticRenderer renderer(ph);
   int checked = 0;
   for (const Vec& t : {Vec(0, 0, 0), Vec(3.5, 0, 0), Vec(-7, 0, 0), Vec(3.5, -2, 1)}) {
-    const Pose pose = euler({t.x(), t.y(), t.z(), 0, 0, 0});
+    const Pose pose = euler_pose({t.x(), t.y(), t.z(), 0, 0, 0});
     const Image img = renderer.render(im, pose, with_derivatives());
     using LV = Eigen::Matrix<long double, 3, 1>;
     const LV a = im.source_w_mm.cast<long double>();
@@ -276,8 +226,8 @@ TEST(AnalyticDerivatives, TranslatedSphereClosedForm) {
     for (double x = -19.5; x <= 19.5; x += 1.5) {
       const double X = x + tx;
       if (!(std::abs(X) < r * 0.999)) continue;
-      const Image img = r0.render(single_ray(Vec(x, -1000, 0), Vec(x, 500, 0)), euler({tx, 0, 0, 0, 0, 0}),
-                                  with_derivatives());
+      const Image img = r0.render(single_ray(Vec(x, -1000, 0), Vec(x, 500, 0)),
+                                  euler_pose({tx, 0, 0, 0, 0, 0}), with_derivatives());
       const double root = std::sqrt((r - X) * (r + X));
       EXPECT_NEAR(img.channel("U")[0], 2 * mu * root, 1e-14);
       EXPECT_NEAR(img.channel("dU/dtx")[0], -2 * mu * X / root, 1e-13 * (1 + std::abs(X / root))) << X;
@@ -291,10 +241,10 @@ TEST(AnalyticDerivatives, TranslatedSphereClosedForm) {
 TEST(AnalyticDerivatives, RotationAboutSphereCentreIsZero) {
   const Vec c(10, 0, -5);
   const EllipsoidPhantom ph({make(c, Vec::Constant(20.0), 0.02)});
-  const Imager im = ap_imager(32, 2.0);
+  const Imager im = ap_imager(32, 32, 2.0);
   const AnalyticRenderer renderer(ph);
   for (const Pose& pose :
-       {euler({0, 0, 0, 10, -20, 30}, c), quaternion({0, 0, 0, 0.9, 0.2, -0.3, 0.25}, c)}) {
+       {euler_pose({0, 0, 0, 10, -20, 30}, c), quaternion_pose({0, 0, 0, 0.9, 0.2, -0.3, 0.25}, c)}) {
     const Image img = renderer.render(im, pose, with_derivatives());
     double trans = 0, rot = 0;
     for (size_t n = 0; n < pose.values.size(); ++n) {
@@ -333,7 +283,7 @@ TEST(AnalyticStiff, ThinRodFromOneMetre) {
         const Vec p_w = center + R * Vec(0, y, z0);
         const Vec dir = R * Vec(std::cos(1e-3), 0, std::sin(1e-3));
         const Image img = renderer.render(single_ray(p_w - 1000.0 * dir, p_w + 500.0 * dir),
-                                          euler({0, 0, 0, 0, 0, 0}), with_derivatives());
+                                          euler_pose({0, 0, 0, 0, 0, 0}), with_derivatives());
         const long double sa = std::sin(alpha), ca = std::cos(alpha), yl = y, zl = z0;
         const long double A = ca * ca / (rr * rr) + sa * sa / (cc * cc), B = zl * sa / (cc * cc);
         const long double C = yl * yl / (rr * rr) + zl * zl / (cc * cc) - 1;
@@ -371,11 +321,11 @@ TEST(AnalyticStiff, ThinRodFromOneMetre) {
 TEST(AnalyticStiff, GimbalLock) {
   test::FpTrap trap;
   const EllipsoidPhantom ph = rotated_set();
-  const Imager im = ap_imager(40, 4.0);
+  const Imager im = ap_imager(40, 40, 4.0);
   const AnalyticRenderer renderer(ph);
   const Vec c(5, -10, 15);
   for (double ry : {90.0, -90.0, 90.0 - 1e-8, -90.0 + 1e-4}) {
-    const Pose pose = euler({3, -2, 5, 15, ry, -25}, c);
+    const Pose pose = euler_pose({3, -2, 5, 15, ry, -25}, c);
     const Image img = renderer.render(im, pose, with_derivatives());
     for (const auto& ch : img.channels)
       for (double v : ch) ASSERT_TRUE(std::isfinite(v));
@@ -405,17 +355,17 @@ TEST(AnalyticStiff, GimbalLock) {
 TEST(AnalyticStiff, QuaternionScale) {
   test::FpTrap trap;
   const EllipsoidPhantom ph = rotated_set();
-  const Imager im = ap_imager(32, 5.0);
+  const Imager im = ap_imager(32, 32, 5.0);
   const AnalyticRenderer renderer(ph);
   const Vec c(5, -10, 15);
   const std::vector<double> q{0.9, 0.2, -0.3, 0.25};
-  const Pose base = quaternion({3, -2, 5, q[0], q[1], q[2], q[3]}, c);
+  const Pose base = quaternion_pose({3, -2, 5, q[0], q[1], q[2], q[3]}, c);
   const Image ref = renderer.render(im, base, with_derivatives());
   double umax = 0;
   for (double v : ref.channel("U")) umax = std::max(umax, std::abs(v));
   for (double s : {1.0, 0x1p-27, 0x1p+27, 1e-8, 1e8, 1e-200, 1e200}) {
     const bool exact = s == std::scalbn(1.0, std::ilogb(s));  // a power of two
-    const Pose pose = quaternion({3, -2, 5, s * q[0], s * q[1], s * q[2], s * q[3]}, c);
+    const Pose pose = quaternion_pose({3, -2, 5, s * q[0], s * q[1], s * q[2], s * q[3]}, c);
     const Image img = renderer.render(im, pose, with_derivatives());
     double du = 0, dt = 0, dq = 0, dot = 0;
     std::vector<double> chmax(7, 0.0);
@@ -455,14 +405,14 @@ TEST(AnalyticStiff, QuaternionScale) {
 TEST(AnalyticStiff, RotationNear180) {
   test::FpTrap trap;
   const EllipsoidPhantom ph = rotated_set();
-  const Imager im = ap_imager(40, 4.0);
+  const Imager im = ap_imager(40, 40, 4.0);
   const Vec c(5, -10, 15);
   const Vec axis = Vec(1, 0.3, -0.2).normalized();
   for (double s : {0.0, 1e-9, 1e-6})
-    expect_fd_match(ph, im, quaternion({3, -2, 5, s, axis.x(), axis.y(), axis.z()}, c),
+    expect_fd_match(ph, im, quaternion_pose({3, -2, 5, s, axis.x(), axis.y(), axis.z()}, c),
                     "quaternion 180 s " + num(s));
-  expect_fd_match(ph, im, euler({3, -2, 5, 0, 0, 180}, c), "euler rz 180");
-  expect_fd_match(ph, im, euler({3, -2, 5, 180 - 1e-6, 10, 0}, c), "euler rx 180 - 1e-6");
+  expect_fd_match(ph, im, euler_pose({3, -2, 5, 0, 0, 180}, c), "euler rz 180");
+  expect_fd_match(ph, im, euler_pose({3, -2, 5, 180 - 1e-6, 10, 0}, c), "euler rx 180 - 1e-6");
 }
 
 // A 1e4 mm translation takes the phantom out of every ray (across it or along it): every
@@ -470,10 +420,10 @@ TEST(AnalyticStiff, RotationNear180) {
 TEST(AnalyticStiff, FarTranslationGivesExactZeros) {
   test::FpTrap trap;
   const EllipsoidPhantom ph = EllipsoidPhantom::shepp_logan_3d();
-  const Imager im = ap_imager(32, 8.0);
+  const Imager im = ap_imager(32, 32, 8.0);
   const AnalyticRenderer renderer(ph);
-  for (const Pose& pose : {euler({1e4, 0, 0, 10, -20, 30}), euler({0, 1e4, 0, 0, 0, 0}),
-                           quaternion({0, 0, -1e4, 0.9, 0.2, -0.3, 0.25})}) {
+  for (const Pose& pose : {euler_pose({1e4, 0, 0, 10, -20, 30}), euler_pose({0, 1e4, 0, 0, 0, 0}),
+                           quaternion_pose({0, 0, -1e4, 0.9, 0.2, -0.3, 0.25})}) {
     RenderRequest req = with_derivatives();
     req.want_L = true;
     const Image img = renderer.render(im, pose, req);
@@ -493,7 +443,7 @@ TEST(AnalyticStiff, TangentRaysFiniteAndBounded) {
   const AnalyticRenderer renderer(sphere);
   std::vector<double> impacts{1.0, std::nextafter(1.0, 0.0), std::nextafter(1.0, 2.0)};
   for (int k = 2; k <= 17; k += 3) impacts.push_back(1.0 - std::pow(10.0, -k));
-  for (const Pose& pose : {euler({0, 0, 0, 0, 0, 0}), quaternion({0, 0, 0, 1, 0, 0, 0})}) {
+  for (const Pose& pose : {euler_pose({0, 0, 0, 0, 0, 0}), quaternion_pose({0, 0, 0, 1, 0, 0, 0})}) {
     for (double d : impacts) {
       const Image img =
           renderer.render(single_ray(Vec(-1000, d * r, 0), Vec(500, d * r, 0)), pose, with_derivatives());
@@ -511,9 +461,9 @@ TEST(AnalyticStiff, TangentRaysFiniteAndBounded) {
   for (const Ellipsoid& e : ph.ellipsoids())
     cap += 2.0 * std::abs(e.density_per_mm) * e.semi_axes_mm.maxCoeff() / e.semi_axes_mm.minCoeff() /
            std::sqrt(EllipsoidPhantom::kTangentFloor);
-  const Imager im = ap_imager(200, 0.75);
-  const Image img =
-      AnalyticRenderer(ph).render(im, euler({3, -2, 5, 10, -20, 30}, Vec(5, -10, 15)), with_derivatives());
+  const Imager im = ap_imager(200, 200, 0.75);
+  const Image img = AnalyticRenderer(ph).render(im, euler_pose({3, -2, 5, 10, -20, 30}, Vec(5, -10, 15)),
+                                                with_derivatives());
   double tmax = 0;
   for (size_t n = 0; n < img.names.size(); ++n)
     for (double v : img.channels[n]) ASSERT_TRUE(std::isfinite(v)) << img.names[n];
@@ -525,12 +475,12 @@ TEST(AnalyticStiff, TangentRaysFiniteAndBounded) {
 
 TEST(AnalyticStiff, ThreadCountDeterminism) {
   const EllipsoidPhantom ph = EllipsoidPhantom::shepp_logan_3d();
-  const Imager im = ap_imager(97, 2.3);
+  const Imager im = ap_imager(97, 97, 2.3);
   const AnalyticRenderer renderer(ph);
   RenderRequest req = with_derivatives();
   req.want_L = true;
-  for (const Pose& pose : {euler({1.5, -2, 3, 10, -20, 5}, Vec(0, 10, 0)),
-                           quaternion({1.5, -2, 3, 0.9, 0.2, -0.3, 0.25}, Vec(0, 10, 0))}) {
+  for (const Pose& pose : {euler_pose({1.5, -2, 3, 10, -20, 5}, Vec(0, 10, 0)),
+                           quaternion_pose({1.5, -2, 3, 0.9, 0.2, -0.3, 0.25}, Vec(0, 10, 0))}) {
     std::vector<Image> images;
     for (size_t threads : {1, 2, 3, 8}) {
       tbb::global_control gc(tbb::global_control::max_allowed_parallelism, threads);

@@ -144,9 +144,10 @@ TEST(AtomicFile, AFailedReadBackIsRefusedNamingTheTargetNotTheTemporary) {
       fail(temp.string(), "corrupt header");
     });
   });
-  EXPECT_NE(msg.find((dir / "x.tg").string() + ": cannot write the Transgraph file: the written file does not "
-                                                 "read back"),
-            std::string::npos)
+  EXPECT_NE(
+      msg.find((dir / "x.tg").string() + ": cannot write the Transgraph file: the written file does not "
+                                         "read back"),
+      std::string::npos)
       << msg;
   EXPECT_EQ(msg.find(seen.filename().string()), std::string::npos) << msg;
   EXPECT_TRUE(files_in(dir).empty());

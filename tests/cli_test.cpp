@@ -179,7 +179,8 @@ TEST_F(CliBadInput, HeaderSizeMismatch) {
     if (e.path().extension() == ".raw" || e.path().extension() == ".zraw") raw = e.path();
   ASSERT_FALSE(raw.empty());
   fs::resize_file(raw, fs::file_size(raw) / 2);
-  expect_clean_failure(drr_volume(dir_ / "v.mhd"), "v.mhd", dir_, {"v.mhd", raw.filename().string(), "scene.json"});
+  expect_clean_failure(drr_volume(dir_ / "v.mhd"), "v.mhd", dir_,
+                       {"v.mhd", raw.filename().string(), "scene.json"});
 }
 
 void write_nrrd_header(const fs::path& path, const std::string& fields, size_t data_bytes) {
@@ -219,7 +220,8 @@ TEST_F(CliBadInput, MissingVolumeFile) {
 TEST_F(CliBadInput, NonOrthonormalDetectorAxes) {
   json j = phantom_scene(out());
   j["imagers"][0]["detector"]["u"] = {1.0, 0.1, 0.0};
-  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "imagers[0].detector", dir_, {"scene.json"});
+  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "imagers[0].detector", dir_,
+                       {"scene.json"});
 }
 
 TEST_F(CliBadInput, ZeroQuaternion) {
@@ -247,13 +249,15 @@ TEST_F(CliBadInput, NotJson) {
 TEST_F(CliBadInput, UnwritableOutputPath) {
   test::write_text(dir_ / "afile", "x");
   json j = phantom_scene((dir_ / "afile" / "x.exr").string());
-  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "afile", dir_, {"scene.json", "afile"});
+  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "afile", dir_,
+                       {"scene.json", "afile"});
 }
 
 TEST_F(CliBadInput, DerivativesOfTheExactCaster) {
   json j = phantom_scene(out());
   j["render"]["derivatives"] = true;
-  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "piecewise-constant", dir_, {"scene.json"});
+  expect_clean_failure(run_cli("drr " + write_scene(dir_, j).string()), "piecewise-constant", dir_,
+                       {"scene.json"});
 }
 
 TEST_F(CliBadInput, CompareMismatchedFiles) {
@@ -299,7 +303,8 @@ TEST(CliAirAttenuation, AddsMuAirTimesTheLengthOutsideTheVolume) {
     for (int r = 0; r < 20; ++r)
       for (int c = 0; c < 24; ++c) {
         const size_t px = static_cast<size_t>(r) * 24 + c;
-        const double len = std::sqrt(std::pow((c - 11.5) * 3, 2) + 800.0 * 800.0 + std::pow((r - 9.5) * 3, 2));
+        const double len =
+            std::sqrt(std::pow((c - 11.5) * 3, 2) + 800.0 * 800.0 + std::pow((r - 9.5) * 3, 2));
         worst = std::max(worst, std::abs(U1[px] - (U0[px] + mu_air * (len - L[px]))));
       }
     EXPECT_LT(worst, 1e-5) << method;  // float32 EXR of U ~ 1
@@ -310,14 +315,13 @@ TEST(CliAirAttenuation, BadSettingsAreOneLineErrors) {
   const auto dir = test::scratch_dir();
   json j = phantom_scene((dir / "a.exr").string());
   j["attenuation"] = {{"model", "mu"}, {"mu_air_per_mm", -1e-3}};
-  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"), "attenuation.mu_air_per_mm",
-                       dir, {"scene.json"});
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"),
+                       "attenuation.mu_air_per_mm", dir, {"scene.json"});
   j["attenuation"]["mu_air_per_mm"] = 1e-3;
   j["render"] = {{"method", "trilinear"}, {"derivatives", true}};
-  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"), "attenuation.mu_air_per_mm",
-                       dir, {"scene.json"});
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"),
+                       "attenuation.mu_air_per_mm", dir, {"scene.json"});
 }
-
 
 // ---------------------------------------------------------------------------------
 // Writes that fail part-way (issue 10): a file-size limit and a full disk leave no file, and
@@ -332,7 +336,8 @@ json transgraph_scene(const fs::path& out_exr, const fs::path& table) {
   j["imagers"][1]["source"] = {-500, 0, 0};
   j["imagers"][1]["detector"]["center"] = {300, 0, 0};
   j["imagers"][1]["detector"]["u"] = {0, 1, 0};
-  j["transgraph"] = json::parse(R"({"nominal_pose": {"parameterization": "euler", "values": [0, 0, 0, 0, 0, 0]},
+  j["transgraph"] =
+      json::parse(R"({"nominal_pose": {"parameterization": "euler", "values": [0, 0, 0, 0, 0, 0]},
     "pose_range": [[-2, 2], [-2, 2], [-2, 2], [-3, 3], [-3, 3], [-3, 3]],
     "c0_spacing_mm": 1.0, "c1_spacing_mm": 0.01, "value_type": "float16"})");
   j["render"] = {{"method", "transgraph"}, {"transgraph", table.string()}};
@@ -348,7 +353,8 @@ struct ShardFiles {
     s0 = dir / "s0.tgs";
     s1 = dir / "s1.tgs";
     scene = write_scene(dir, transgraph_scene(dir / "out.exr", full));
-    for (const auto& [out, shard] : {std::pair{full, std::string()}, {s0, " --shard 0/2"}, {s1, " --shard 1/2"}}) {
+    for (const auto& [out, shard] :
+         {std::pair{full, std::string()}, {s0, " --shard 0/2"}, {s1, " --shard 1/2"}}) {
       const auto r = run_cli("-q transgraph build " + scene.string() + " --out " + out.string() + shard);
       EXPECT_EQ(r.exit_code, 0) << r.output;
     }
@@ -360,11 +366,11 @@ TEST(CliWriteFailure, MergePastAFileSizeLimitLeavesNoFile) {
   const auto out = f.dir / "out" / "merged.tg";
   fs::create_directories(out.parent_path());
   // ulimit -f counts 512-byte (sh) or 1024-byte (bash) blocks: at most 2 MiB of the 7.5 MB file.
-  const std::string cmd = "ulimit -f 2048; \"" + test::cli_path().string() + "\" transgraph merge " + out.string() +
-                          " " + f.s1.string() + " " + f.s0.string() + " 2>&1";
+  const std::string cmd = "ulimit -f 2048; \"" + test::cli_path().string() + "\" transgraph merge " +
+                          out.string() + " " + f.s1.string() + " " + f.s0.string() + " 2>&1";
   const auto limited = test::run_shell(cmd);
-  expect_clean_failure(limited, out.string() + ": cannot write the Transgraph file: File too large", out.parent_path(),
-                       {});
+  expect_clean_failure(limited, out.string() + ": cannot write the Transgraph file: File too large",
+                       out.parent_path(), {});
   EXPECT_EQ(limited.exit_code, 1);
   // Without the limit the same merge is whole and byte-identical to the single build.
   const auto ok = run_cli("transgraph merge " + out.string() + " " + f.s1.string() + " " + f.s0.string());
@@ -377,7 +383,8 @@ class TmpfsMount {
  public:
   TmpfsMount(const fs::path& at, const std::string& size) : at_(at) {
     fs::create_directories(at);
-    mounted_ = test::run_shell("mount -t tmpfs -o size=" + size + " drrlab_test " + at.string() + " 2>&1").exit_code == 0;
+    mounted_ = test::run_shell("mount -t tmpfs -o size=" + size + " drrlab_test " + at.string() + " 2>&1")
+                   .exit_code == 0;
   }
   ~TmpfsMount() {
     if (mounted_) test::run_shell("umount " + at_.string() + " 2>&1");
@@ -392,7 +399,8 @@ class TmpfsMount {
 TEST(CliWriteFailure, AFullDiskLeavesNoFileForTheTransgraphAndTheExr) {
   const ShardFiles f;
   const TmpfsMount disk(f.dir / "disk", "2m");
-  if (!disk.mounted()) GTEST_SKIP() << "cannot mount a tmpfs here (not root); the file-size-limit test covers it";
+  if (!disk.mounted())
+    GTEST_SKIP() << "cannot mount a tmpfs here (not root); the file-size-limit test covers it";
   const auto merged = f.dir / "disk" / "merged.tg";
   const auto r = run_cli("transgraph merge " + merged.string() + " " + f.s0.string() + " " + f.s1.string());
   expect_clean_failure(r, merged.string() + ": cannot write the Transgraph file: No space left on device",
@@ -401,7 +409,8 @@ TEST(CliWriteFailure, AFullDiskLeavesNoFileForTheTransgraphAndTheExr) {
   // The build prints its table sizes first; its error is the last line.
   const auto build = run_cli("-q transgraph build " + f.scene.string() + " --out " + merged.string());
   EXPECT_EQ(build.exit_code, 1) << build.output;
-  EXPECT_NE(build.output.rfind("drrlab: error: " + merged.string() + ": cannot write the Transgraph file: No space"),
+  EXPECT_NE(build.output.rfind("drrlab: error: " + merged.string() +
+                               ": cannot write the Transgraph file: No space"),
             std::string::npos)
       << build.output;
   EXPECT_TRUE(fs::is_empty(f.dir / "disk"));
@@ -412,13 +421,15 @@ TEST(CliWriteFailure, AFullDiskLeavesNoFileForTheTransgraphAndTheExr) {
   j["imagers"][0]["detector"]["pixels"] = {256, 256};
   j["imagers"][1]["detector"]["pixels"] = {256, 256};
   const auto drr = run_cli("-q drr " + write_scene(f.dir, j, "big.json").string());
-  expect_clean_failure(drr, "big.exr: cannot write the EXR: No space left on device", f.dir / "disk", {"filler"});
+  expect_clean_failure(drr, "big.exr: cannot write the EXR: No space left on device", f.dir / "disk",
+                       {"filler"});
 }
 
 TEST(CliWriteFailure, InfoReportsATruncatedTransgraph) {
   const ShardFiles f;
   const std::string bytes = test::read_text(f.full);
-  for (const auto& [name, keep] : {std::pair{"cut.tg", bytes.size() / 3}, {"cut_shard.tgs", size_t{100000}}}) {
+  for (const auto& [name, keep] :
+       {std::pair{"cut.tg", bytes.size() / 3}, {"cut_shard.tgs", size_t{100000}}}) {
     const auto cut = f.dir / name;
     const std::string& from = std::string(name) == "cut.tg" ? bytes : test::read_text(f.s0);
     test::write_text(cut, from.substr(0, keep));

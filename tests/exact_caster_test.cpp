@@ -1,7 +1,6 @@
 // Tests of the exact Amanatides-Woo caster (reference/exact_caster.h) against an
 // independent Siddon-style reference, closed-form chords and the stiff cases of
 // ../shared/stiff-cases.md ("Exact voxel caster").
-#include "reference/analytic.h"
 #include "reference/exact_caster.h"
 
 #include <gtest/gtest.h>
@@ -13,11 +12,12 @@
 #include <random>
 #include <vector>
 
-#include "core/phantom.h"
-#include "reference/oracle/siddon.h"
-#include "pipeline/pipeline.h"
 #include "core/error.h"
+#include "core/phantom.h"
 #include "core/volume.h"
+#include "pipeline/pipeline.h"
+#include "reference/analytic.h"
+#include "reference/oracle/siddon.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -46,28 +46,11 @@ double voxel_floor(const Volume& v) {
   return static_cast<double>(*std::max_element(v.data.begin(), v.data.end())) * v.spacing_mm.minCoeff();
 }
 
-Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
-  std::normal_distribution<double> n(0, 1);
-  Eigen::Quaterniond q(n(rng), n(rng), n(rng), n(rng));
-  return q.normalized().toRotationMatrix();
-}
+using test::random_rotation;  // tests/test_util.h
 
 Volume unit_grid(std::array<int64_t, 3> dims, std::mt19937_64& rng) {
   // Voxel faces at integer mm: voxel i covers [i, i+1] mm.
   return make_volume(dims, Vec(1, 1, 1), Vec(0.5, 0.5, 0.5), Eigen::Matrix3d::Identity(), rng);
-}
-
-// A detector looking along +y (u = x, v = -z) with square pixels.
-Imager y_imager(const Vec& source, const Vec& center, int cols, int rows, double pixel_mm) {
-  Imager im;
-  im.source_w_mm = source;
-  im.center_w_mm = center;
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = cols;
-  im.rows = rows;
-  im.du_mm = im.dv_mm = pixel_mm;
-  return im;
 }
 
 double ray(const ExactCaster& caster, const Vec& a, const Vec& b, double* L = nullptr) {
@@ -259,7 +242,8 @@ TEST(ExactCasterStiff, HalfPixelDetectorOffsetsOnVoxelPlanes) {
     const Image img = caster.render(im, Pose{}, RenderRequest{});
     for (int r = 0; r < im.rows; ++r)
       for (int c = 0; c < im.cols; ++c) {
-        const long double want = siddon_reference(v, im.source_w_mm, im.pixel_center_w(c, r), Eigen::Isometry3d::Identity());
+        const long double want =
+            siddon_reference(v, im.source_w_mm, im.pixel_center_w(c, r), Eigen::Isometry3d::Identity());
         EXPECT_TRUE(rel_err(img.channel("U")[static_cast<size_t>(r * im.cols + c)], want, 1e-300) < 1e-12)
             << "shift " << shift << " pixel " << c << "," << r;
       }
@@ -283,8 +267,8 @@ TEST(ExactCasterStiff, LongRaysKeepDoublePrecision) {
   std::mt19937_64 rng(11);
   std::uniform_real_distribution<double> u(-1, 1);
   for (bool checker : {false, true}) {
-    const Volume v = make_volume({64, 64, 64}, Vec(0.5, 0.5, 0.5), Vec(-16, -16, -16), Eigen::Matrix3d::Identity(),
-                                 rng, checker);
+    const Volume v = make_volume({64, 64, 64}, Vec(0.5, 0.5, 0.5), Vec(-16, -16, -16),
+                                 Eigen::Matrix3d::Identity(), rng, checker);
     ExactCaster caster(v);
     double worst = 0;
     for (int n = 0; n < 300; ++n) {
@@ -328,13 +312,13 @@ TEST(ExactCasterStiff, OneVoxelThickVolumesAndGrazingRays) {
   for (int n = 0; n < 300; ++n) {
     const Vec a(u(rng) * 30 + 10, u(rng) * 30 + 10, -5 + u(rng));
     const Vec b(u(rng) * 30 + 10, u(rng) * 30 + 10, 6 + u(rng));
-    EXPECT_TRUE(rel_err(ray(caster, a, b), siddon_reference(v, a, b, Eigen::Isometry3d::Identity()), voxel_floor(v)) <
-                1e-12);
+    EXPECT_TRUE(rel_err(ray(caster, a, b), siddon_reference(v, a, b, Eigen::Isometry3d::Identity()),
+                        voxel_floor(v)) < 1e-12);
   }
   double layer = 0;
   for (int64_t i = 0; i < 20; ++i) layer += v.at(i, 7, 0);
   EXPECT_NEAR(ray(caster, Vec(-5, 7.5, 0.0), Vec(25, 7.5, 0.0)), layer, 1e-14);  // lower face: inside
-  EXPECT_EQ(ray(caster, Vec(-5, 7.5, 1.0), Vec(25, 7.5, 1.0)), 0.0);            // upper face: miss
+  EXPECT_EQ(ray(caster, Vec(-5, 7.5, 1.0), Vec(25, 7.5, 1.0)), 0.0);             // upper face: miss
   // Grazing: slopes of 1e-12 across the slab agree with the reference.
   for (double eps : {1e-12, 1e-9, 1e-6}) {
     const Vec a(-5, 7.5, 0.5 - eps * 15), b(25, 7.5, 0.5 + eps * 15);
@@ -348,7 +332,8 @@ TEST(ExactCasterStiff, OneVoxelThickVolumesAndGrazingRays) {
     const double bound = 10 * voxel_floor(v) * 2.2e-16 / slope;
     const double got = ray(caster, g0, g1);
     const double want_g = static_cast<double>(siddon_reference(v, g0, g1, Eigen::Isometry3d::Identity()));
-    EXPECT_TRUE(std::abs(got - want_g) <= bound) << eps << ": " << got << " vs " << want_g << " bound " << bound;
+    EXPECT_TRUE(std::abs(got - want_g) <= bound)
+        << eps << ": " << got << " vs " << want_g << " bound " << bound;
   }
 }
 
@@ -378,11 +363,11 @@ TEST(ExactCasterStiff, MissesAreExactlyZeroAndNonFiniteRaysAreBounded) {
 // Results are identical bit for bit for any thread count.
 TEST(ExactCaster, ThreadCountDeterminism) {
   std::mt19937_64 rng(15);
-  const Volume v = make_volume({40, 37, 31}, Vec(1.1, 0.9, 1.3), Vec(-20, -15, -18), random_rotation(rng), rng);
+  const Volume v =
+      make_volume({40, 37, 31}, Vec(1.1, 0.9, 1.3), Vec(-20, -15, -18), random_rotation(rng), rng);
   ExactCaster caster(v);
-  const Imager im = y_imager(Vec(0, -800, 0), Vec(0, 400, 0), 97, 83, 1.3);
-  Pose pose;
-  pose.values = {1.5, -2, 3, 10, -20, 5};
+  const Imager im = test::ap_imager(97, 83, 1.3, 800.0, 1200.0);
+  const Pose pose = test::euler_pose({1.5, -2, 3, 10, -20, 5});
   RenderRequest req;
   req.want_L = true;
   std::vector<Image> images;
@@ -405,12 +390,14 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
   std::uniform_real_distribution<double> u(-1, 1);
   int64_t rays = 0, general = 0;
   for (int trial = 0; trial < 12; ++trial) {
-    const std::array<int64_t, 3> dims{1 + static_cast<int64_t>(rng() % 17), 1 + static_cast<int64_t>(rng() % 17),
+    const std::array<int64_t, 3> dims{1 + static_cast<int64_t>(rng() % 17),
+                                      1 + static_cast<int64_t>(rng() % 17),
                                       1 + static_cast<int64_t>(rng() % 17)};
     const bool unit = trial % 3 == 0;  // 1 mm axis-aligned grid: lattice ties
-    const Volume v = unit ? unit_grid({10, 10, 10}, rng)
-                          : make_volume(dims, Vec(0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng))),
-                                        Vec(u(rng), u(rng), u(rng)), random_rotation(rng), rng);
+    const Volume v =
+        unit ? unit_grid({10, 10, 10}, rng)
+             : make_volume(dims, Vec(0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng)), 0.5 + std::abs(u(rng))),
+                           Vec(u(rng), u(rng), u(rng)), random_rotation(rng), rng);
     ExactCaster packet(v), scalar(v);  // packets vs one ray of the same caster; vs scalar
     scalar.set_simd(false);
     const Eigen::Affine3d T = packet.T_grid_w(Pose{});
@@ -436,7 +423,8 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
             b_w[l] = a_w + Vec(20, 20, 3 * std::abs(u(rng)));
             break;
           case 2:  // axis-parallel and in-plane rays
-            b_w[l] = a_w + Vec(l % 3 == 0 ? 50 : 0, l % 3 == 1 ? 50 : 0, l % 3 == 2 ? 50 : 0) + Vec(0, 0, l > 4 ? 3 : 0);
+            b_w[l] = a_w + Vec(l % 3 == 0 ? 50 : 0, l % 3 == 1 ? 50 : 0, l % 3 == 2 ? 50 : 0) +
+                     Vec(0, 0, l > 4 ? 3 : 0);
             break;
           case 3:  // mixed major axes and misses in one packet
             b_w[l] = a_w + 50.0 * Vec(u(rng), u(rng), u(rng));
@@ -452,7 +440,8 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
       for (int l = 0; l < count; ++l) {
         const RayIntegral want = packet.integrate_grid(T * a_w, b_g[l], len[l]);
         ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0)
-            << "trial " << trial << " batch " << batch << " lane " << l << ": " << got[l].U << " vs " << want.U;
+            << "trial " << trial << " batch " << batch << " lane " << l << ": " << got[l].U << " vs "
+            << want.U;
         ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
         ASSERT_EQ(got[l].steps, want.steps);
         ASSERT_EQ(got[l].general, want.general);
@@ -491,7 +480,8 @@ TEST(ExactCaster, PacketPathOnStiffGeometries) {
   // crossing one voxel of a thin volume sees whole.
   for (const Case& k : {Case{{9, 7, 8}, 0.01, 1e2}, Case{{9, 7, 8}, 50.0, 5e5}, Case{{1, 6, 5}, 1.0, 3e3},
                         Case{{6, 1, 1}, 2.0, 6e3}}) {
-    const Volume v = make_volume(k.dims, Vec(k.spacing, k.spacing, k.spacing), Vec::Zero(), random_rotation(rng), rng);
+    const Volume v =
+        make_volume(k.dims, Vec(k.spacing, k.spacing, k.spacing), Vec::Zero(), random_rotation(rng), rng);
     ExactCaster caster(v);
     const Eigen::Affine3d T = caster.T_grid_w(Pose{});
     const Vec c = v.center_ct_mm();
@@ -504,7 +494,7 @@ TEST(ExactCaster, PacketPathOnStiffGeometries) {
       for (int l = 0; l < ExactCaster::kPacketSize; ++l) {
         Vec& b_w = bw[l];
         b_w = c + 0.5 * size * Vec(u(rng), u(rng), u(rng)) + 3.0 * size * dir;
-        if (batch % 4 == 1) b_w = a_w - (b_w - a_w);                      // detector behind the source
+        if (batch % 4 == 1) b_w = a_w - (b_w - a_w);  // detector behind the source
         if (batch % 4 == 2) b_w = a_w + 2.0 * k.source_mm * Vec(dir.x(), dir.y(), 0.0);  // grazing / parallel
         b_g[l] = T * b_w;
         len[l] = (b_w - a_w).norm();
@@ -515,8 +505,9 @@ TEST(ExactCaster, PacketPathOnStiffGeometries) {
         const RayIntegral want = caster.integrate_grid(T * a_w, b_g[l], len[l]);
         ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0) << k.spacing << " batch " << batch;
         ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
-        worst = std::max(worst, rel_err(got[l].U, siddon_reference(v, a_w, bw[l], Eigen::Isometry3d::Identity()),
-                                                voxel_floor(v)));
+        worst =
+            std::max(worst, rel_err(got[l].U, siddon_reference(v, a_w, bw[l], Eigen::Isometry3d::Identity()),
+                                    voxel_floor(v)));
       }
     }
   }
@@ -527,10 +518,11 @@ TEST(ExactCaster, PacketPathOnStiffGeometries) {
 // render() (packets) equals one integrate_grid per pixel, SIMD on and off.
 TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
   std::mt19937_64 rng(32);
-  const Volume v = make_volume({23, 19, 29}, Vec(1.2, 0.8, 1.0), Vec(-12, -8, -15), random_rotation(rng), rng);
-  const Imager im = y_imager(Vec(5, -300, 2), Vec(0, 200, 0), 45, 37, 1.7);  // 45: not a multiple of 8
-  Pose pose;
-  pose.values = {2.5, -1, 3, 12, -7, 4};
+  const Volume v =
+      make_volume({23, 19, 29}, Vec(1.2, 0.8, 1.0), Vec(-12, -8, -15), random_rotation(rng), rng);
+  Imager im = test::ap_imager(45, 37, 1.7, 300.0, 500.0);  // 45: not a multiple of 8
+  im.source_w_mm = Vec(5, -300, 2);                        // off the detector's axis
+  const Pose pose = test::euler_pose({2.5, -1, 3, 12, -7, 4});
   RenderRequest req;
   req.want_L = true;
   Image reused;  // render_into over a previous image of another pose equals a fresh render
@@ -545,7 +537,8 @@ TEST(ExactCaster, RenderEqualsOneRayPerPixel) {
     for (int r = 0; r < im.rows; ++r)
       for (int c = 0; c < im.cols; ++c) {
         const Vec p = im.pixel_center_w(c, r);
-        const RayIntegral want = caster.integrate_grid(T * im.source_w_mm, T * p, (p - im.source_w_mm).norm());
+        const RayIntegral want =
+            caster.integrate_grid(T * im.source_w_mm, T * p, (p - im.source_w_mm).norm());
         const size_t n = static_cast<size_t>(r) * im.cols + c;
         ASSERT_EQ(std::memcmp(&image.find("U")->at(n), &want.U, sizeof(double)), 0) << c << "," << r;
         ASSERT_EQ(std::memcmp(&image.find("L")->at(n), &want.L_mm, sizeof(double)), 0) << c << "," << r;
@@ -574,13 +567,7 @@ TEST(ExactCaster, DerivativesAreRefusedWithAReason) {
 TEST(ExactCaster, VoxelisedPhantomConvergesToAnalytic) {
   const EllipsoidPhantom phantom({{Vec(1, -2, 3), Vec(30, 22, 26), Vec(10, 20, 30), 0.02},
                                   {Vec(-5, 4, 0), Vec(8, 12, 6), Vec(0, 0, 45), 0.01}});
-  Imager im;
-  im.source_w_mm = Vec(0, -1000, 0);
-  im.center_w_mm = Vec(0, 500, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = im.rows = 64;
-  im.du_mm = im.dv_mm = 1.4;
+  const Imager im = test::ap_imager(64, 64, 1.4);  // source 1 m before the origin, detector 0.5 m behind
   const AnalyticRenderer analytic(phantom);
   const Image truth = analytic.render(im, Pose{}, RenderRequest{});
   std::vector<double> rms;
@@ -616,20 +603,15 @@ namespace {
 void check_real_ct(const std::filesystem::path& file) {
   Volume hu = read_volume(file);
   std::vector<double> mu_double(hu.data.size());
-  for (size_t n = 0; n < hu.data.size(); ++n) mu_double[n] = std::max(0.0, 0.02 * (1.0 + hu.data[n] / 1000.0));
+  for (size_t n = 0; n < hu.data.size(); ++n)
+    mu_double[n] = std::max(0.0, 0.02 * (1.0 + hu.data[n] / 1000.0));
   Volume mu = hu;
   apply_attenuation(mu, AttenuationModel::HU, 0.02);
   ExactCaster caster(mu);
   const Vec iso = mu.center_ct_mm();
-  Imager im;  // AP: source 1000 mm before the isocentre, detector 500 mm behind, 409.6 mm wide
-  im.source_w_mm = iso + Vec(0, -1000, 0);
-  im.center_w_mm = iso + Vec(0, 500, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = im.rows = 48;
-  im.du_mm = im.dv_mm = 409.6 / 48;
-  Pose pose;
-  pose.values = {0, 0, 0, 0, 0, 0};
+  // AP: source 1000 mm before the isocentre, detector 500 mm behind it, 409.6 mm wide.
+  const Imager im = test::ap_imager(48, 48, 409.6 / 48, 1000.0, 1500.0, iso);
+  const Pose pose = test::euler_pose({0, 0, 0, 0, 0, 0});
   const Image img = caster.render(im, pose, RenderRequest{});
   const Eigen::Isometry3d I = Eigen::Isometry3d::Identity();
   double worst = 0, peak = 0;

@@ -22,21 +22,28 @@ TEST(Golden, ManifestListsAnalyticPhantomScenesWithTolerances) {
     EXPECT_FALSE(c.generator_version.empty()) << c.name;
     EXPECT_FALSE(c.max_rel.empty()) << c.name;
     const std::string scene = test::read_text(kManifest.parent_path() / c.scene);
-    EXPECT_EQ(scene.find("shared/data"), std::string::npos) << c.name << ": golden scenes use analytic phantoms";
+    EXPECT_EQ(scene.find("shared/data"), std::string::npos)
+        << c.name << ": golden scenes use analytic phantoms";
     EXPECT_LT(std::filesystem::file_size(kManifest.parent_path() / c.exr), 200u * 1024u) << c.name;
   }
 }
 
-TEST(Golden, EveryCaseReproducesWithinTolerance) {
-  const auto cases = read_golden_manifest(kManifest);
-  const auto scratch = test::cli_path().parent_path() / "golden_failures";
-  for (const auto& c : cases) {
-    const GoldenCheck r = check_golden_case(c, kManifest.parent_path(), scratch);
-    EXPECT_TRUE(r.passed) << c.name << ": " << r.message;
-    for (const auto& d : r.diffs) std::printf("%-44s %-8s %-3s max_rel %.3e\n", c.name.c_str(), d.part.c_str(),
-                                              d.channel.c_str(), d.max_rel);
-  }
+// One test per manifest entry (ctest names the case that fails):
+// Manifest/GoldenCases.ReproducesWithinTolerance/<case>.
+class GoldenCases : public ::testing::TestWithParam<GoldenCase> {};
+
+TEST_P(GoldenCases, ReproducesWithinTolerance) {
+  const GoldenCase& c = GetParam();
+  const GoldenCheck r =
+      check_golden_case(c, kManifest.parent_path(), test::cli_path().parent_path() / "golden_failures");
+  EXPECT_TRUE(r.passed) << c.name << ": " << r.message;
+  for (const auto& d : r.diffs)
+    std::printf("%-44s %-8s %-3s max_rel %.3e\n", c.name.c_str(), d.part.c_str(), d.channel.c_str(),
+                d.max_rel);
 }
+
+INSTANTIATE_TEST_SUITE_P(Manifest, GoldenCases, ::testing::ValuesIn(read_golden_manifest(kManifest)),
+                         [](const ::testing::TestParamInfo<GoldenCase>& info) { return info.param.name; });
 
 // The checker must fail when the renderer drifts: perturb one golden pixel by more than
 // the tolerance (in a scratch copy) and expect a failure naming the channel.

@@ -19,44 +19,19 @@
 #include <vector>
 
 #include "core/error.h"
+#include "tests/test_opencv.h"  // without OpenCV, PNGs are checked with the decoder below only
 #include "tests/test_util.h"
-
-// The library links OpenCV privately, so its headers may not be visible here; the PNG is
-// then checked with the small independent decoder below only.
-#if __has_include(<opencv2/imgcodecs.hpp>)
-#include "core/opencv.h"
-#define DRRLAB_TEST_HAVE_OPENCV 1
-#else
-#define DRRLAB_TEST_HAVE_OPENCV 0
-#endif
 
 namespace drrlab {
 namespace {
 
 namespace fs = std::filesystem;
+using test::expect_error;    // a one-line drrlab::Error containing every needle
+using test::folder_entries;  // sorted names in a folder
 using test::scratch_dir;
 
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 constexpr double kInf = std::numeric_limits<double>::infinity();
-
-// Runs `fn`, expecting a drrlab::Error whose one-line message contains every `needle`.
-void expect_error(const std::function<void()>& fn, const std::vector<std::string>& needles) {
-  try {
-    fn();
-    ADD_FAILURE() << "no drrlab::Error thrown";
-  } catch (const Error& e) {
-    const std::string message = e.what();
-    EXPECT_EQ(message.find('\n'), std::string::npos) << message;
-    for (const auto& needle : needles) EXPECT_NE(message.find(needle), std::string::npos) << message;
-  }
-}
-
-std::vector<std::string> folder_entries(const fs::path& folder) {
-  std::vector<std::string> names;
-  for (const auto& entry : fs::directory_iterator(folder)) names.push_back(entry.path().filename().string());
-  std::sort(names.begin(), names.end());
-  return names;
-}
 
 std::vector<uint8_t> read_bytes(const fs::path& path) {
   std::ifstream in(path, std::ios::binary);

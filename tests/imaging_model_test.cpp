@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "core/error.h"
+#include "core/gradient_check.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -22,16 +23,8 @@ namespace {
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 constexpr double kInf = std::numeric_limits<double>::infinity();
 
-// Runs `fn`, expecting a drrlab::Error whose message contains every `needle`.
-void expect_error(const std::function<void()>& fn, const std::vector<std::string>& needles) {
-  try {
-    fn();
-    ADD_FAILURE() << "no drrlab::Error thrown";
-  } catch (const Error& e) {
-    const std::string message = e.what();
-    for (const auto& needle : needles) EXPECT_NE(message.find(needle), std::string::npos) << message;
-  }
-}
+using test::expect_error;  // one-line drrlab::Error containing every needle (tests/test_util.h)
+using test::random_rotation;
 
 // The quaternion matrix entries 1 - 2 (j^2 + k^2), 2 (i j - s k), ... of a normalised q carry
 // a few ulps of 1 (Eigen's own toRotationMatrix shows R^T R - I up to ~1.7e-15 on random q),
@@ -71,11 +64,6 @@ Mat3 seed_eq_2_6(double rx, double ry, double rz) {
 
 Mat3 eigen_quaternion(double s, double i, double j, double k) {
   return Eigen::Quaterniond(s, i, j, k).normalized().toRotationMatrix();
-}
-
-Mat3 random_rotation(std::mt19937_64& rng) {
-  std::normal_distribution<double> n(0.0, 1.0);
-  return Eigen::Quaterniond(n(rng), n(rng), n(rng), n(rng)).normalized().toRotationMatrix();
 }
 
 // ---------------------------------------------------------------------------------
@@ -302,13 +290,8 @@ TEST(RotationQuaternion, NearHalfTurn) {
 // Poses
 // ---------------------------------------------------------------------------------
 
-Pose make_pose(PoseParameterization p, std::vector<double> values, const Vec3& center) {
-  Pose pose;
-  pose.parameterization = p;
-  pose.values = std::move(values);
-  pose.center_w_mm = center;
-  return pose;
-}
+using test::euler_pose;
+using test::quaternion_pose;
 
 TEST(Pose, TctwMatchesDefinitionOnRandomPoints) {
   std::mt19937_64 rng(7);
@@ -319,8 +302,8 @@ TEST(Pose, TctwMatchesDefinitionOnRandomPoints) {
     const Vec3 tr(mm(rng), mm(rng), mm(rng));
     const double rx = deg(rng), ry = deg(rng), rz = deg(rng);
     const double s = n(rng), i = n(rng), j = n(rng), k = n(rng);
-    const Pose euler = make_pose(PoseParameterization::Euler, {tr.x(), tr.y(), tr.z(), rx, ry, rz}, c);
-    const Pose quat = make_pose(PoseParameterization::Quaternion, {tr.x(), tr.y(), tr.z(), s, i, j, k}, c);
+    const Pose euler = euler_pose({tr.x(), tr.y(), tr.z(), rx, ry, rz}, c);
+    const Pose quat = quaternion_pose({tr.x(), tr.y(), tr.z(), s, i, j, k}, c);
     euler.validate("euler");
     quat.validate("quat");
     const Mat3 Re = eigen_euler(rx, ry, rz), Rq = eigen_quaternion(s, i, j, k);
@@ -346,11 +329,11 @@ TEST(Pose, IdentityPoseIsIdentity) {
   const Pose def;  // euler zeros, centre 0
   EXPECT_EQ(def.T_ct_w().matrix(), Mat4::Identity());
   const Vec3 c(-3.54, -161.32, 260.80);
-  const Pose euler = make_pose(PoseParameterization::Euler, {0, 0, 0, 0, 0, 0}, c);
+  const Pose euler = euler_pose({0, 0, 0, 0, 0, 0}, c);
   EXPECT_EQ(euler.T_ct_w().matrix(), Mat4::Identity());
-  const Pose quat = make_pose(PoseParameterization::Quaternion, {0, 0, 0, 1, 0, 0, 0}, c);
+  const Pose quat = quaternion_pose({0, 0, 0, 1, 0, 0, 0}, c);
   EXPECT_EQ(quat.T_ct_w().matrix(), Mat4::Identity());
-  const Pose quat_scaled = make_pose(PoseParameterization::Quaternion, {0, 0, 0, 1e-100, 0, 0, 0}, c);
+  const Pose quat_scaled = quaternion_pose({0, 0, 0, 1e-100, 0, 0, 0}, c);
   EXPECT_EQ(quat_scaled.T_ct_w().matrix(), Mat4::Identity());
   const Vec3 p(12.5, -1e3, 7.25);
   EXPECT_EQ(euler.T_ct_w() * p, p);
@@ -362,9 +345,8 @@ TEST(Pose, RotationCentreIsAFixedPointOfAPureRotation) {
   std::normal_distribution<double> n(0.0, 1.0);
   for (int t = 0; t < 200; ++t) {
     const Vec3 c(mm(rng), mm(rng), mm(rng));
-    const Pose euler = make_pose(PoseParameterization::Euler, {0, 0, 0, deg(rng), deg(rng), deg(rng)}, c);
-    const Pose quat =
-        make_pose(PoseParameterization::Quaternion, {0, 0, 0, n(rng), n(rng), n(rng), n(rng)}, c);
+    const Pose euler = euler_pose({0, 0, 0, deg(rng), deg(rng), deg(rng)}, c);
+    const Pose quat = quaternion_pose({0, 0, 0, n(rng), n(rng), n(rng), n(rng)}, c);
     const double err_e = (euler.T_ct_w() * c - c).norm(), err_q = (quat.T_ct_w() * c - c).norm();
     EXPECT_TRUE(err_e < 1e-12) << err_e;
     EXPECT_TRUE(err_q < 1e-12) << err_q;
@@ -378,14 +360,14 @@ TEST(Pose, RotationCentreIsAFixedPointOfAPureRotation) {
 TEST(Pose, LargeTranslations) {
   const Vec3 c(100, -200, 300);
   for (const Vec3& tr : {Vec3(1e4, 0, 0), Vec3(0, -1e4, 0), Vec3(0, 0, 1e4), Vec3(1e4, -1e4, 1e4)}) {
-    const Pose euler = make_pose(PoseParameterization::Euler, {tr.x(), tr.y(), tr.z(), 0, 0, 0}, c);
-    const Pose quat = make_pose(PoseParameterization::Quaternion, {tr.x(), tr.y(), tr.z(), 2, 0, 0, 0}, c);
+    const Pose euler = euler_pose({tr.x(), tr.y(), tr.z(), 0, 0, 0}, c);
+    const Pose quat = quaternion_pose({tr.x(), tr.y(), tr.z(), 2, 0, 0, 0}, c);
     for (const Vec3& p : {Vec3(0, 0, 0), Vec3(-3.54, -161.32, 260.8), Vec3(1e4, 1e4, -1e4)}) {
       EXPECT_TRUE((euler.T_ct_w() * p - (p + tr)).norm() < 1e-11);
       EXPECT_TRUE((quat.T_ct_w() * p - (p + tr)).norm() < 1e-11);
     }
     // With a rotation too.
-    const Pose rot = make_pose(PoseParameterization::Euler, {tr.x(), tr.y(), tr.z(), 10, -20, 30}, c);
+    const Pose rot = euler_pose({tr.x(), tr.y(), tr.z(), 10, -20, 30}, c);
     const Mat3 R = eigen_euler(10, -20, 30);
     const Vec3 p(250, -40, 75);
     const double err = (rot.T_ct_w() * p - (R * (p - c) + c + tr)).norm();
@@ -394,56 +376,40 @@ TEST(Pose, LargeTranslations) {
 }
 
 TEST(Pose, ValidateRejectsWrongCountsAndNonFiniteValues) {
+  expect_error([] { euler_pose({0, 0, 0, 0, 0, 0, 0}, Vec3::Zero()).validate("p"); }, {"p", "6", "7"});
+  expect_error([] { euler_pose({0, 0, 0, 0, 0}, Vec3::Zero()).validate("p"); }, {"p", "6", "5"});
+  expect_error([] { quaternion_pose({0, 0, 0, 1, 0, 0}, Vec3::Zero()).validate("p"); }, {"p", "7", "6"});
+  expect_error([] { euler_pose({}, Vec3::Zero()).validate("p"); }, {"p"});
   expect_error(
       [] {
-        make_pose(PoseParameterization::Euler, {0, 0, 0, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
-      },
-      {"p", "6", "7"});
-  expect_error(
-      [] {
-        make_pose(PoseParameterization::Euler, {0, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
-      },
-      {"p", "6", "5"});
-  expect_error(
-      [] {
-        make_pose(PoseParameterization::Quaternion, {0, 0, 0, 1, 0, 0}, Vec3::Zero()).validate("p");
-      },
-      {"p", "7", "6"});
-  expect_error([] { make_pose(PoseParameterization::Euler, {}, Vec3::Zero()).validate("p"); }, {"p"});
-  expect_error(
-      [] {
-        make_pose(PoseParameterization::Euler, {0, kNaN, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
+        euler_pose({0, kNaN, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
       },
       {"p", "values[1]", "finite"});
   expect_error(
       [] {
-        make_pose(PoseParameterization::Euler, {0, 0, 0, 0, 0, kInf}, Vec3::Zero()).validate("p");
+        euler_pose({0, 0, 0, 0, 0, kInf}, Vec3::Zero()).validate("p");
       },
       {"p", "values[5]", "finite"});
   expect_error(
       [] {
-        make_pose(PoseParameterization::Quaternion, {0, 0, 0, 1, 0, kNaN, 0}, Vec3::Zero()).validate("p");
+        quaternion_pose({0, 0, 0, 1, 0, kNaN, 0}, Vec3::Zero()).validate("p");
       },
       {"p", "values[5]"});
+  expect_error([] { euler_pose({0, 0, 0, 0, 0, 0}, Vec3(0, kNaN, 0)).validate("p"); }, {"p", "center"});
   expect_error(
       [] {
-        make_pose(PoseParameterization::Euler, {0, 0, 0, 0, 0, 0}, Vec3(0, kNaN, 0)).validate("p");
-      },
-      {"p", "center"});
-  expect_error(
-      [] {
-        make_pose(PoseParameterization::Quaternion, {0, 0, 0, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
+        quaternion_pose({0, 0, 0, 0, 0, 0, 0}, Vec3::Zero()).validate("p");
       },
       {"p", "zero norm"});
   // Valid poses pass.
-  make_pose(PoseParameterization::Euler, {1, 2, 3, 90, 90, 90}, Vec3(1, 2, 3)).validate("p");
-  make_pose(PoseParameterization::Quaternion, {1, 2, 3, 1e-300, 0, 0, 0}, Vec3(1, 2, 3)).validate("p");
+  euler_pose({1, 2, 3, 90, 90, 90}, Vec3(1, 2, 3)).validate("p");
+  quaternion_pose({1, 2, 3, 1e-300, 0, 0, 0}, Vec3(1, 2, 3)).validate("p");
 }
 
 TEST(Pose, ParameterNamesAndToString) {
   const Pose euler;
   EXPECT_EQ(euler.parameter_names(), (std::vector<std::string>{"tx", "ty", "tz", "rx", "ry", "rz"}));
-  const Pose quat = make_pose(PoseParameterization::Quaternion, {0, 0, 0, 1, 0, 0, 0}, Vec3::Zero());
+  const Pose quat = quaternion_pose({0, 0, 0, 1, 0, 0, 0}, Vec3::Zero());
   EXPECT_EQ(quat.parameter_names(), (std::vector<std::string>{"tx", "ty", "tz", "s", "i", "j", "k"}));
   EXPECT_EQ(euler.to_string(), "euler [0, 0, 0, 0, 0, 0] center [0, 0, 0]");
   EXPECT_EQ(to_string(PoseParameterization::Quaternion), "quaternion");
@@ -641,36 +607,38 @@ TEST(Pinhole, RejectsBadFocalLengthAndNonRigidFrames) {
 namespace drrlab {
 namespace {
 
-// Central differences of T_ct_w with Richardson extrapolation (h, h/2).
-Vec3 fd_dp(const Pose& pose, size_t n, const Vec3& p_w, double h) {
-  auto at = [&](double delta) {
+// d p_ct / d gamma (PoseJacobian::dp_ct) at the world point p against Richardson-extrapolated
+// central differences of p_ct = T_ct_w(gamma) p (steps 1e-3; core/gradient_check.h). The
+// scale is the analytic derivative's RMS over the three coordinates floored at 0.5, so
+// rel_rms <= tol means |fd - an| <= tol max(|an|, 0.87): stricter than tol max(|an|, 1).
+GradientCheckReport check_dp_ct(const Pose& pose, const Vec3& p) {
+  const PoseJacobian J = pose_jacobian(pose);
+  std::vector<std::vector<double>> analytic;
+  for (size_t n = 0; n < pose.values.size(); ++n) {
+    const Vec3 an = J.dp_ct(n, p);
+    analytic.push_back({an.x(), an.y(), an.z()});
+  }
+  const auto p_ct = [&](const std::vector<double>& values) {
     Pose q = pose;
-    q.values[n] += delta;
-    return Vec3(q.T_ct_w() * p_w);
+    q.values = values;
+    const Vec3 x = q.T_ct_w() * p;
+    return std::vector<double>{x.x(), x.y(), x.z()};
   };
-  const Vec3 d1 = (at(h) - at(-h)) / (2 * h);
-  const Vec3 d2 = (at(h / 2) - at(-h / 2)) / h;
-  return (4 * d2 - d1) / 3;
+  GradientCheckOptions options;
+  options.label = pose.to_string();
+  options.names = pose.parameter_names();
+  options.relative_to = GradientReference::kAnalytic;
+  options.scale_floor = 0.5;
+  return check_gradient(p_ct, pose.values, std::vector<double>(pose.values.size(), 1e-3), analytic, options);
 }
 
 TEST(PoseJacobian, MatchesRichardsonFiniteDifferencesForBothParameterizations) {
-  Pose e;
-  e.values = {3, -4, 5, 12, -25, 40};
-  e.center_w_mm = Vec3(10, -20, 30);
-  Pose q;
-  q.parameterization = PoseParameterization::Quaternion;
-  q.values = {3, -4, 5, 2.0, 0.3, -0.4, 0.5};
-  q.center_w_mm = Vec3(10, -20, 30);
-  const Vec3 p(120, -80, 60);
-  for (const Pose& pose : {e, q}) {
-    const PoseJacobian J = pose_jacobian(pose);
-    for (size_t n = 0; n < pose.values.size(); ++n) {
-      const Vec3 fd = fd_dp(pose, n, p, 1e-3);
-      const Vec3 an = J.dp_ct(n, p);
-      EXPECT_TRUE((fd - an).norm() <= 1e-7 * std::max(1.0, an.norm())) << to_string(pose.parameterization) << " " << n
-                                                                         << ": " << fd.transpose() << " vs "
-                                                                         << an.transpose();
-    }
+  const Vec3 c(10, -20, 30), p(120, -80, 60);
+  for (const Pose& pose :
+       {euler_pose({3, -4, 5, 12, -25, 40}, c), quaternion_pose({3, -4, 5, 2.0, 0.3, -0.4, 0.5}, c)}) {
+    const GradientCheckReport report = check_dp_ct(pose, p);
+    for (const GradientCheckRow& row : report.rows)
+      EXPECT_TRUE(row.rel_rms <= 1e-7) << row.name << "\n" << report.to_string();
   }
 }
 
@@ -711,6 +679,9 @@ TEST(PoseJacobian, GimbalLockIsReportedThroughTheConditionNumber) {
       EXPECT_TRUE(c > 0.5 * expect && c < 4 * expect) << ry << " " << off << ": " << c;
       const PoseJacobian J = pose_jacobian(e);
       for (const auto& d : J.dR) EXPECT_TRUE(d.allFinite());
+      const GradientCheckReport report = check_dp_ct(e, Vec3(120, -80, 60));
+      for (const GradientCheckRow& row : report.rows)
+        EXPECT_TRUE(row.rel_rms <= 1e-7) << row.name << "\n" << report.to_string();
     }
   }
   Pose q;

@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "core/error.h"
+#include "core/gradient_check.h"
 #include "core/imaging_model.h"
 #include "tests/test_util.h"
 
@@ -273,18 +274,10 @@ bool far_from_kinks(const std::vector<Ellipsoid>& list, const Vec& a, const Vec&
   return true;
 }
 
-// Central differences at h and h/2 combined by Richardson extrapolation (error O(h^4)).
-template <typename F>
-double richardson(const F& f, double h) {
-  const double d1 = (f(h) - f(-h)) / (2.0 * h);
-  const double d2 = (f(0.5 * h) - f(-0.5 * h)) / h;
-  return (4.0 * d2 - d1) / 3.0;
-}
-
 // Random segments through rotated, overlapping ellipsoids, many starting or ending inside one
 // (clipped ends), random endpoint velocities: the closed form matches Richardson-extrapolated
-// central differences of line_integral to ~1e-10 relative; line_integral_gradient returns the
-// line integral bit for bit.
+// central differences of line_integral (the scalar gradient check) to ~1e-10 relative; line_integral_gradient
+// returns the line integral bit for bit.
 TEST(PhantomDerivative, MatchesFiniteDifferences) {
   const std::vector<Ellipsoid> list{make(Vec(1, -2, 3), Vec(9, 5, 7), 0.02, Vec(30, -20, 75)),
                                     make(Vec(-3, 1, 0), Vec(4, 6, 3), -0.01, Vec(-50, 10, 5)),
@@ -308,10 +301,18 @@ TEST(PhantomDerivative, MatchesFiniteDifferences) {
     ASSERT_EQ(u, ph.line_integral(a, b)) << "ray " << n;  // bit-identical
     const double got = ph.line_integral_derivative(a, b, da, db);
     EXPECT_EQ(got, ga.dot(da) + gb.dot(db));
-    const double fd = richardson([&](double l) { return ph.line_integral(a + l * da, b + l * db); }, 1e-3);
-    // Scale: the derivative of a chord under O(1) velocities is at most ~ max density * few.
-    const double err = std::abs(got - fd) / std::max(std::abs(fd), 0.05);
-    EXPECT_TRUE(err < 1e-8) << "ray " << n << ": closed form " << got << ", FD " << fd;
+    // U(l) = line_integral(a + l da, b + l db) at l = 0 (core/gradient_check.h), relative to the
+    // numeric derivative floored at 0.05: the derivative of a chord under O(1) velocities is at
+    // most ~ max density * few.
+    GradientCheckOptions options;
+    options.label = "ray " + std::to_string(n);
+    options.names = {"l"};
+    options.scale_floor = 0.05;
+    const GradientCheckReport report = check_scalar_gradient(
+        [&](const std::vector<double>& l) { return ph.line_integral(a + l[0] * da, b + l[0] * db); }, {0.0},
+        {1e-3}, {got}, options);
+    const double err = report.param(0).rel_rms;
+    EXPECT_TRUE(err < 1e-8) << "closed form " << got << "\n" << report.to_string();
     worst = std::max(worst, err);
     ++checked;
     if (ph.density_at(a) != 0.0) ++clipped;

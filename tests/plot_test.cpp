@@ -13,16 +13,8 @@
 #include <vector>
 
 #include "core/error.h"
+#include "tests/test_opencv.h"  // without OpenCV, plots are read back through read_png_rgb only
 #include "tests/test_util.h"
-
-// The library links OpenCV privately, so its headers may not be visible here; the plot is
-// then read back through read_png_rgb (cv::imread inside the library) only.
-#if __has_include(<opencv2/imgcodecs.hpp>)
-#include "core/opencv.h"
-#define DRRLAB_TEST_HAVE_OPENCV 1
-#else
-#define DRRLAB_TEST_HAVE_OPENCV 0
-#endif
 
 namespace drrlab {
 namespace {
@@ -52,22 +44,13 @@ int64_t non_white_pixels(const RgbRaster& r) {
   return count;
 }
 
-// Only the final file is left: the temporary was renamed, not copied.
-void expect_only_file(const fs::path& dir, const fs::path& file) {
-  int entries = 0;
-  for (const auto& e : fs::directory_iterator(dir)) {
-    ++entries;
-    EXPECT_EQ(e.path().filename(), file.filename());
-  }
-  EXPECT_EQ(entries, 1);
-}
-
 TEST(Plot, TwoSeriesRoundTrip) {
   const fs::path dir = scratch_dir();
   const fs::path path = dir / "plot.png";
   write_plot_png(path, "max error vs time", "time (s)", "max relative error", two_series(), true, true);
   ASSERT_TRUE(fs::exists(path));
-  expect_only_file(dir, path);
+  // Only the final file is left: the temporary was renamed, not copied.
+  EXPECT_EQ(test::folder_entries(dir), std::vector<std::string>{"plot.png"});
 
   const RgbRaster r = read_png_rgb(path);
   EXPECT_EQ(r.width, 1100);
@@ -120,12 +103,7 @@ TEST(Plot, LogAxisSkipsNonPositiveAndNonFinite) {
 TEST(Plot, UnwritablePathThrowsNamingIt) {
   const fs::path dir = scratch_dir();
   const fs::path path = dir / "no" / "such" / "folder" / "plot.png";
-  try {
-    write_plot_png(path, "t", "x", "y", two_series(), true, true);
-    FAIL() << "expected drrlab::Error";
-  } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find(path.string()), std::string::npos) << e.what();
-  }
+  test::expect_error([&] { write_plot_png(path, "t", "x", "y", two_series(), true, true); }, {path.string()});
   EXPECT_FALSE(fs::exists(path));
   EXPECT_TRUE(fs::is_empty(dir)) << "no temporary left behind";
 }

@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "core/error.h"
+#include "core/phantom.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -689,7 +690,7 @@ TEST(DefaultScene, ParsesAsAnalyticSheppLogan) {
   const Scene s = parse_scene(default_scene_json(), "<embedded>");
   EXPECT_EQ(s.render.method, "analytic");
   EXPECT_TRUE(s.volume.is_phantom);
-  EXPECT_EQ(s.volume.phantom_name, "shepp-logan");
+  EXPECT_EQ(s.volume.phantom_name, "shepp-logan-modified");
   EXPECT_FALSE(s.volume.voxelize);
   ASSERT_EQ(s.imagers.size(), 1u);
   EXPECT_EQ(s.imagers[0].name, "ap");
@@ -705,6 +706,45 @@ TEST(DefaultScene, ParsesAsAnalyticSheppLogan) {
   const Scene r = read_scene_file(file);
   EXPECT_EQ(r.render.method, "analytic");
   EXPECT_EQ(r.output_path, file.parent_path() / s.output_path);
+}
+
+}  // namespace
+}  // namespace drrlab
+
+namespace drrlab {
+namespace {
+
+// The main job's phantom: the Kak-Slaney geometry with the Yu-Ye-Wang densities, whose inner
+// structures differ from the brain by 10 to 20 % of the skull's density instead of 1 %, so
+// they show in the preview's window. The golden case keeps "shepp-logan" (the original table).
+TEST(DefaultScene, TheModifiedSheppLoganHasTheOriginalGeometryAndHigherContrast) {
+  const EllipsoidPhantom original = EllipsoidPhantom::shepp_logan_3d(100.0, 0.02);
+  const EllipsoidPhantom modified = EllipsoidPhantom::shepp_logan_3d_modified(100.0, 0.02);
+  ASSERT_EQ(original.ellipsoids().size(), 10u);
+  ASSERT_EQ(modified.ellipsoids().size(), 10u);
+  const double yu_ye_wang[10] = {1.0, -0.8, -0.2, -0.2, 0.2, 0.2, 0.1, 0.1, 0.2, -0.2};
+  for (size_t n = 0; n < 10; ++n) {
+    const Ellipsoid &a = original.ellipsoids()[n], &b = modified.ellipsoids()[n];
+    EXPECT_EQ(a.center_mm, b.center_mm) << n;
+    EXPECT_EQ(a.semi_axes_mm, b.semi_axes_mm) << n;
+    EXPECT_EQ(a.rotation_deg, b.rotation_deg) << n;
+    EXPECT_DOUBLE_EQ(b.density_per_mm, 0.02 * yu_ye_wang[n]) << n;
+  }
+  // Inner contrast relative to the skull: ellipsoid e (index 4) against the skull (index 0).
+  EXPECT_NEAR(original.ellipsoids()[4].density_per_mm / original.ellipsoids()[0].density_per_mm, 0.01, 1e-12);
+  EXPECT_NEAR(modified.ellipsoids()[4].density_per_mm / modified.ellipsoids()[0].density_per_mm, 0.2, 1e-12);
+  // The scene names reach the right table.
+  json j = default_scene_json();
+  EXPECT_EQ(j["volume"]["phantom"], "shepp-logan-modified");
+  j["volume"]["phantom"] = "shepp-logan";
+  EXPECT_EQ(parse_scene(j, "<embedded>").volume.phantom_name, "shepp-logan");
+  j["volume"]["phantom"] = "shepp-logan-2";
+  try {
+    parse_scene(j, "<embedded>");
+    ADD_FAILURE() << "unknown phantom accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("\"shepp-logan-modified\""), std::string::npos) << e.what();
+  }
 }
 
 }  // namespace

@@ -1,20 +1,23 @@
 #include "tests/test_util.h"
 
-#include "reference/methods.h"
-
+#include <algorithm>
 #include <cfenv>
 #include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <sstream>
 
+#include "core/error.h"
+#include "core/renderer.h"
+#include "reference/methods.h"
+#include "reference/transgraph/methods.h"
+
 namespace drrlab::test {
 
 namespace {
 // Every test executable renders through the registry, as the CLI does (app/main.cpp).
-const bool kMethodsRegistered = (register_reference_methods(), true);
+const bool kMethodsRegistered = (register_reference_methods(), register_transgraph_methods(), true);
 }  // namespace
-
 
 std::filesystem::path data_dir() {
   if (const char* env = std::getenv("DRRLAB_DATA_DIR"); env && *env) return env;
@@ -96,6 +99,103 @@ Imager transgraph_test_imager(int cols, int rows, double spacing_mm) {
   imager.rows = rows;
   imager.du_mm = imager.dv_mm = spacing_mm;
   return imager;
+}
+
+std::vector<std::string> folder_entries(const std::filesystem::path& folder) {
+  std::vector<std::string> names;
+  for (const auto& entry : std::filesystem::directory_iterator(folder))
+    names.push_back(entry.path().filename().string());
+  std::sort(names.begin(), names.end());
+  return names;
+}
+
+void expect_error(const std::function<void()>& fn, const std::vector<std::string>& needles) {
+  try {
+    fn();
+    ADD_FAILURE() << "no drrlab::Error thrown; expected one containing \""
+                  << (needles.empty() ? "" : needles[0]) << "\"";
+  } catch (const Error& e) {
+    const std::string message = e.what();
+    EXPECT_EQ(message.find('\n'), std::string::npos) << message;
+    for (const auto& needle : needles)
+      EXPECT_NE(message.find(needle), std::string::npos) << "missing \"" << needle << "\" in: " << message;
+  }
+}
+
+namespace {
+Pose make_pose(PoseParameterization parameterization, std::vector<double> values,
+               const Eigen::Vector3d& center) {
+  Pose p;
+  p.parameterization = parameterization;
+  p.values = std::move(values);
+  p.center_w_mm = center;
+  return p;
+}
+}  // namespace
+
+Pose euler_pose(std::vector<double> values, const Eigen::Vector3d& center) {
+  return make_pose(PoseParameterization::Euler, std::move(values), center);
+}
+
+Pose quaternion_pose(std::vector<double> values, const Eigen::Vector3d& center) {
+  return make_pose(PoseParameterization::Quaternion, std::move(values), center);
+}
+
+Pose random_euler_pose(std::mt19937_64& rng, double half_range) {
+  std::uniform_real_distribution<double> u(-half_range, half_range);
+  Pose p;
+  for (auto& v : p.values) v = u(rng);
+  return p;
+}
+
+Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
+  std::normal_distribution<double> n(0.0, 1.0);
+  Eigen::Quaterniond q(n(rng), n(rng), n(rng), n(rng));
+  return q.normalized().toRotationMatrix();
+}
+
+std::vector<double> pose_steps(const Pose& pose, double translation_h, double rotation_h,
+                               double quaternion_h) {
+  std::vector<double> h(pose.values.size(), translation_h);
+  const bool quaternion = pose.parameterization == PoseParameterization::Quaternion;
+  for (size_t n = 3; n < h.size(); ++n) h[n] = quaternion ? quaternion_h : rotation_h;
+  return h;
+}
+
+GradientCheckReport check_pose_derivatives(const Renderer& renderer, const Imager& im, const Pose& pose,
+                                           const std::vector<double>& h, GradientCheckOptions options) {
+  RenderRequest req;
+  req.derivatives = true;
+  const Image rendered = renderer.render(im, pose, req);
+  options.names.clear();
+  options.cols = im.cols;
+  std::vector<std::vector<double>> analytic;
+  for (const std::string& name : pose.parameter_names()) {
+    options.names.push_back("dU/d" + name);
+    analytic.push_back(rendered.channel("dU/d" + name));
+  }
+  const auto U = [&](const std::vector<double>& values) {
+    Pose p = pose;
+    p.values = values;
+    return renderer.render(im, p, RenderRequest{}).channel("U");
+  };
+  const GradientCheckReport report = check_gradient(U, pose.values, h, analytic, options);
+  std::printf("%s", report.to_string().c_str());
+  return report;
+}
+
+Imager ap_imager(int cols, int rows, double spacing_mm, double source_distance_mm,
+                 double detector_distance_mm, const Eigen::Vector3d& iso) {
+  Imager im;
+  im.name = "ap";
+  im.source_w_mm = iso + Eigen::Vector3d(0, -source_distance_mm, 0);
+  im.center_w_mm = im.source_w_mm + Eigen::Vector3d(0, detector_distance_mm, 0);
+  im.u_w = Eigen::Vector3d::UnitX();
+  im.v_w = Eigen::Vector3d(0, 0, -1);
+  im.cols = cols;
+  im.rows = rows;
+  im.du_mm = im.dv_mm = spacing_mm;
+  return im;
 }
 
 std::string read_text(const std::filesystem::path& path) {

@@ -4,8 +4,6 @@
 // support box, rays grazing it, poses outside the range), the support box's silhouettes that let blocks
 // skip the per-pixel box test, determinism and the scene setting.
 // The float64 path is the reference here: its own accuracy is tested in transgraph_test.cpp.
-#include "reference/transgraph/fast_lookup.h"
-
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
 
@@ -16,11 +14,12 @@
 #include <string>
 #include <vector>
 
-#include "core/phantom.h"
-#include "pipeline/pipeline.h"
-#include "reference/transgraph/transgraph.h"
 #include "core/error.h"
+#include "core/phantom.h"
 #include "core/scene.h"
+#include "pipeline/pipeline.h"
+#include "reference/transgraph/fast_lookup.h"
+#include "reference/transgraph/transgraph.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -49,26 +48,22 @@ struct FastFixture {
     tg = build_transgraph(mu, {imager}, settings, opt);
     tables.push_back(tg.tables[0]);
     for (auto type : {TransgraphValueType::kFloat16, TransgraphValueType::kQuantised16})
-      tables.push_back(relayout_transgraph(convert_transgraph_values(tg.tables[0], type), TransgraphLayout::kOffsetMajor));
+      tables.push_back(
+          relayout_transgraph(convert_transgraph_values(tg.tables[0], type), TransgraphLayout::kOffsetMajor));
   }
 };
 
-Pose random_pose(std::mt19937_64& rng, double half_range) {
-  std::uniform_real_distribution<double> u(-half_range, half_range);
-  Pose p;
-  for (auto& v : p.values) v = u(rng);
-  return p;
-}
+using test::random_euler_pose;  // every value uniform in [-half_range, half_range] (tests/test_util.h)
 
 struct Agreement {
-  double max_rel = 0;       // max |U32 - U64| / range of U64 over pixels valid in both
-  int64_t valid_diff = 0;   // pixels valid in one path only
+  double max_rel = 0;      // max |U32 - U64| / range of U64 over pixels valid in both
+  int64_t valid_diff = 0;  // pixels valid in one path only
   int64_t pixels = 0, valid_both = 0;
 };
 
 // Renders with both precisions and compares; every channel must be finite and invalid pixels 0.
-Agreement compare_precisions(const TransgraphRenderer& r64, const TransgraphRenderer& r32, const TransgraphTable& tb,
-                             const Imager& im, const Pose& pose) {
+Agreement compare_precisions(const TransgraphRenderer& r64, const TransgraphRenderer& r32,
+                             const TransgraphTable& tb, const Imager& im, const Pose& pose) {
   RenderRequest req;
   const Image a = r32.render_table(tb, im, pose, req), b = r64.render_table(tb, im, pose, req);
   const auto &Ua = a.channel("U"), &Ub = b.channel("U"), &va = a.channel("valid"), &vb = b.channel("valid");
@@ -107,17 +102,19 @@ TEST(TransgraphFast, MatchesTheFloat64PathForEveryValueType) {
     Agreement worst;
     for (int n = 0; n < 14; ++n) {
       // 12 poses inside the range, 2 outside it (invalid pixels).
-      const Agreement g = compare_precisions(r64, r32, f.tables[t], f.imager, random_pose(rng, n < 12 ? 5.0 : 12.0));
+      const Agreement g =
+          compare_precisions(r64, r32, f.tables[t], f.imager, random_euler_pose(rng, n < 12 ? 5.0 : 12.0));
       worst.max_rel = std::max(worst.max_rel, g.max_rel);
       worst.valid_diff += g.valid_diff;
       worst.pixels += g.pixels;
       worst.valid_both += g.valid_both;
     }
-    std::printf("%-12s max |U32 - U64| %.2e of range, valid differs at %lld of %lld pixels; blocks %lld by the "
-                "block path, %lld general, %lld pixels handed back\n",
-                names[t], worst.max_rel, (long long)worst.valid_diff, (long long)worst.pixels,
-                (long long)r32.fast_counts().block, (long long)r32.fast_counts().general,
-                (long long)r32.fast_counts().handed_back);
+    std::printf(
+        "%-12s max |U32 - U64| %.2e of range, valid differs at %lld of %lld pixels; blocks %lld by the "
+        "block path, %lld general, %lld pixels handed back\n",
+        names[t], worst.max_rel, (long long)worst.valid_diff, (long long)worst.pixels,
+        (long long)r32.fast_counts().block, (long long)r32.fast_counts().general,
+        (long long)r32.fast_counts().handed_back);
     EXPECT_LT(worst.max_rel, 2e-5) << names[t];
     EXPECT_LE(worst.valid_diff, worst.pixels / 1000) << names[t];  // region borders only
     EXPECT_GT(worst.valid_both, worst.pixels / 2) << names[t];
@@ -142,7 +139,7 @@ TEST(TransgraphFast, TheGeneralPathServesTiltedRowsAndAgrees) {
     const Float32Renderer r32(f.tg);
     std::mt19937_64 rng(3);
     for (int n = 0; n < 4; ++n) {
-      const Agreement g = compare_precisions(r64, r32, f.tables[t], tilted, random_pose(rng, 3.0));
+      const Agreement g = compare_precisions(r64, r32, f.tables[t], tilted, random_euler_pose(rng, 3.0));
       EXPECT_LT(g.max_rel, 2e-5) << t;
       EXPECT_LE(g.valid_diff, g.pixels / 500) << t;
     }
@@ -157,7 +154,8 @@ TEST(TransgraphFast, OddSizesAndMaskedTails) {
   FastFixture& f = FastFixture::get();
   const TransgraphRenderer r64(f.tg);
   const Float32Renderer r32(f.tg);
-  for (auto [cols, rows] : {std::pair{37, 23}, std::pair{1, 1}, std::pair{17, 1}, std::pair{16, 3}, std::pair{300, 2}}) {
+  for (auto [cols, rows] :
+       {std::pair{37, 23}, std::pair{1, 1}, std::pair{17, 1}, std::pair{16, 3}, std::pair{300, 2}}) {
     Imager im = f.imager;
     im.cols = cols, im.rows = rows;
     im.du_mm = im.dv_mm = 300.0 / std::max(cols, rows);
@@ -292,15 +290,17 @@ TEST(TransgraphFast, SilhouettesBoundTheSupportBox) {
     SilhouetteCase c;
   };
   std::vector<Named> views;
-  views.push_back({"AP", view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(), -Vec3::UnitZ(), 200, 180)});
+  views.push_back({"AP", view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(),
+                              -Vec3::UnitZ(), 200, 180)});
   for (const auto& [a, b] : std::vector<std::pair<double, double>>{{0.35, 0.2}, {-0.7, 0.5}, {1.2, -0.9}}) {
     const Eigen::Matrix3d R =
         (Eigen::AngleAxisd(a, Vec3::UnitZ()) * Eigen::AngleAxisd(b, Vec3::UnitX())).toRotationMatrix();
-    views.push_back({"oblique", view(centre + R * Vec3(0, -1000, 0), centre + R * Vec3(0, 500, 0), R * Vec3::UnitX(),
-                                     R * -Vec3::UnitZ(), 200, 180)});
+    views.push_back({"oblique", view(centre + R * Vec3(0, -1000, 0), centre + R * Vec3(0, 500, 0),
+                                     R * Vec3::UnitX(), R * -Vec3::UnitZ(), 200, 180)});
   }
   // Near source: the box fills most of the detector (magnification about 3).
-  views.push_back({"near", view(centre + Vec3(0, -250, 0), centre + Vec3(0, 400, 0), Vec3::UnitX(), -Vec3::UnitZ(), 256, 256)});
+  views.push_back({"near", view(centre + Vec3(0, -250, 0), centre + Vec3(0, 400, 0), Vec3::UnitX(),
+                                -Vec3::UnitZ(), 256, 256)});
   for (const Named& v : views) {
     const tgfast::Frame fr = silhouette_frame(v.c);
     ASSERT_GT(fr.outer.n, 2) << v.name;
@@ -338,7 +338,8 @@ TEST(TransgraphFast, SilhouettesBoundTheSupportBox) {
     EXPECT_EQ(fr.inner.n, 0);
   }
   {  // detector cutting the box (pixels inside it): an outer silhouette only
-    SilhouetteCase c = view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 20, 0), Vec3::UnitX(), -Vec3::UnitZ(), 64, 64);
+    SilhouetteCase c =
+        view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 20, 0), Vec3::UnitX(), -Vec3::UnitZ(), 64, 64);
     const tgfast::Frame fr = silhouette_frame(c);
     EXPECT_GT(fr.outer.n, 2);
     EXPECT_EQ(fr.inner.n, 0);
@@ -350,7 +351,8 @@ TEST(TransgraphFast, SilhouettesBoundTheSupportBox) {
     EXPECT_EQ(fr.inner.n, 0);
   }
   {  // degenerate pixel frame (rows parallel to columns): none
-    SilhouetteCase c = view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(), Vec3::UnitX(), 64, 64);
+    SilhouetteCase c =
+        view(centre + Vec3(0, -1000, 0), centre + Vec3(0, 500, 0), Vec3::UnitX(), Vec3::UnitX(), 64, 64);
     const tgfast::Frame fr = silhouette_frame(c);
     EXPECT_EQ(fr.outer.n, 0);
     EXPECT_EQ(fr.inner.n, 0);
@@ -391,7 +393,7 @@ TEST(TransgraphFast, DerivativeRequestsKeepTheFloat64Path) {
   RenderRequest req;
   req.derivatives = true;
   std::mt19937_64 rng(8);
-  const Pose pose = random_pose(rng, 4.0);
+  const Pose pose = random_euler_pose(rng, 4.0);
   for (const auto& tb : f.tables) {
     const Image a = r32.render_table(tb, f.imager, pose, req), b = r64.render_table(tb, f.imager, pose, req);
     EXPECT_EQ(a.names, b.names);
@@ -404,7 +406,7 @@ TEST(TransgraphFast, ThreadCountDoesNotChangeTheImage) {
   FastFixture& f = FastFixture::get();
   const Float32Renderer r32(f.tg);
   std::mt19937_64 rng(21);
-  const Pose pose = random_pose(rng, 5.0);
+  const Pose pose = random_euler_pose(rng, 5.0);
   Image one;
   {
     tbb::global_control gc(tbb::global_control::max_allowed_parallelism, 1);
@@ -438,20 +440,21 @@ TEST(TransgraphFast, SceneSettingSelectsTheKernel) {
   const Transgraph loaded = read_transgraph(dir / "phantom.tg");
   SceneData data;
   data.mu = f.mu;
-  nlohmann::json j = {{"scene", "drrlab-1"},
-                      {"volume", {{"file", "unused.nii"}}},
-                      {"imagers", nlohmann::json::array({{{"name", "ap"},
-                                                          {"source", {0, 0, -1000}},
-                                                          {"detector",
-                                                           {{"center", {0, 0, 500}},
-                                                            {"u", {1, 0, 0}},
-                                                            {"v", {0, 1, 0}},
-                                                            {"pixels", {101, 77}},
-                                                            {"spacing", {3.0, 3.0}}}}}})},
-                      {"poses", nlohmann::json::array({{{"parameterization", "euler"}, {"values", {1, -2, 0.5, 2, -1, 3}}}})},
-                      {"render", {{"method", "transgraph"}, {"transgraph", (dir / "phantom.tg").string()},
-                                  {"precision", "float32"}}},
-                      {"output", {{"path", (dir / "out.exr").string()}}}};
+  nlohmann::json j = {
+      {"scene", "drrlab-1"},
+      {"volume", {{"file", "unused.nii"}}},
+      {"imagers", nlohmann::json::array({{{"name", "ap"},
+                                          {"source", {0, 0, -1000}},
+                                          {"detector",
+                                           {{"center", {0, 0, 500}},
+                                            {"u", {1, 0, 0}},
+                                            {"v", {0, 1, 0}},
+                                            {"pixels", {101, 77}},
+                                            {"spacing", {3.0, 3.0}}}}}})},
+      {"poses", nlohmann::json::array({{{"parameterization", "euler"}, {"values", {1, -2, 0.5, 2, -1, 3}}}})},
+      {"render",
+       {{"method", "transgraph"}, {"transgraph", (dir / "phantom.tg").string()}, {"precision", "float32"}}},
+      {"output", {{"path", (dir / "out.exr").string()}}}};
   const Scene scene = parse_scene(j, dir / "scene.json");
   const auto renderer = make_renderer(scene, data);
   const Image a = renderer->render(scene.imagers[0], scene.poses[0], RenderRequest{});

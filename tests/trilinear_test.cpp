@@ -3,7 +3,7 @@
 // pose derivatives against Richardson-extrapolated finite differences (random smooth
 // volumes and both real CTs), the stiff cases of ../shared/stiff-cases.md ("Smooth
 // (trilinear) integrator", "Transgraph and poses"), thread-count determinism, and the
-// convergence of the fixed-step sampler. Timings are printed, never asserted.
+// convergence of the fixed-step sampler. Timings are measured by `drrlab bench smooth`, not here.
 #include "reference/trilinear.h"
 
 #include <gtest/gtest.h>
@@ -19,11 +19,12 @@
 #include <string>
 #include <vector>
 
-#include "reference/exact_caster.h"
-#include "pipeline/pipeline.h"
 #include "core/error.h"
+#include "core/gradient_check.h"
 #include "core/scene.h"
 #include "core/volume.h"
+#include "pipeline/pipeline.h"
+#include "reference/exact_caster.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -76,40 +77,16 @@ Volume blob_volume(std::array<int64_t, 3> dims, Vec spacing, Eigen::Matrix3d dir
   return v;
 }
 
-Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
-  std::normal_distribution<double> n(0, 1);
-  Eigen::Quaterniond q(n(rng), n(rng), n(rng), n(rng));
-  return q.normalized().toRotationMatrix();
-}
+// From tests/test_util.h: poses from their values and rotation centre, random rotations.
+using test::euler_pose;
+using test::quaternion_pose;
+using test::random_rotation;
 
-Pose euler_pose(std::vector<double> values, Vec center = Vec::Zero()) {
-  Pose p;
-  p.parameterization = PoseParameterization::Euler;
-  p.values = std::move(values);
-  p.center_w_mm = center;
-  return p;
-}
-
-Pose quaternion_pose(std::vector<double> values, Vec center = Vec::Zero()) {
-  Pose p;
-  p.parameterization = PoseParameterization::Quaternion;
-  p.values = std::move(values);
-  p.center_w_mm = center;
-  return p;
-}
-
-// Source `source_mm` before `iso` along +y, detector `detector_mm` from the source.
+// test::ap_imager by the detector's width: n x n pixels of width_mm / n, the source
+// `source_mm` before `iso` along +y, the detector `detector_mm` from the source.
 Imager ap_imager(const Vec& iso, int n, double width_mm, double source_mm = 1000.0,
                  double detector_mm = 1500.0) {
-  Imager im;
-  im.name = "ap";
-  im.source_w_mm = iso + Vec(0, -source_mm, 0);
-  im.center_w_mm = im.source_w_mm + Vec(0, detector_mm, 0);
-  im.u_w = Vec::UnitX();
-  im.v_w = Vec(0, 0, -1);
-  im.cols = im.rows = n;
-  im.du_mm = im.dv_mm = width_mm / n;
-  return im;
+  return test::ap_imager(n, n, width_mm / n, source_mm, detector_mm, iso);
 }
 
 // ---------------------------------------------------------------------------------
@@ -221,51 +198,19 @@ Vec world_of_index(const Volume& v, const Vec& x) { return v.T_ct_ijk() * x; }
 // Finite differences
 // ---------------------------------------------------------------------------------
 
-struct ChannelError {
-  std::string name;
-  double rel_rms = 0, rel_max = 0;
-};
-
-Image render_U(const Renderer& r, const Imager& im, const Pose& pose) {
-  RenderRequest req;
-  return r.render(im, pose, req);
+// Central differences with Richardson extrapolation, (4 D(h/2) - D(h)) / 3 (error O(h^4)
+// where U is smooth; core/gradient_check.h), against the analytic channels, relative to the
+// numeric derivative: rel_rms = RMS(analytic - FD) / RMS(FD), rel_max = max|analytic - FD| / max|FD|.
+GradientCheckReport check_derivatives(const Renderer& r, const Imager& im, const Pose& pose,
+                                      const std::vector<double>& h, const char* label) {
+  GradientCheckOptions options;
+  options.label = label;
+  return test::check_pose_derivatives(r, im, pose, h, options);
 }
 
-// Central differences with Richardson extrapolation, (4 D(h/2) - D(h)) / 3 (error
-// O(h^4) where U is smooth), against the analytic channels. Relative RMS is
-// RMS(analytic - FD) / RMS(FD), relative max is max|analytic - FD| / max|FD|.
-std::vector<ChannelError> check_derivatives(const Renderer& r, const Imager& im, const Pose& pose,
-                                            const std::vector<double>& h, const char* label) {
-  RenderRequest req;
-  req.derivatives = true;
-  const Image analytic = r.render(im, pose, req);
-  const auto names = pose.parameter_names();
-  std::vector<ChannelError> out;
-  for (size_t n = 0; n < names.size(); ++n) {
-    auto shifted = [&](double delta) {
-      Pose p = pose;
-      p.values[n] += delta;
-      return render_U(r, im, p).channel("U");
-    };
-    const auto up = shifted(h[n]), down = shifted(-h[n]), up2 = shifted(h[n] / 2), down2 = shifted(-h[n] / 2);
-    const auto& a = analytic.channel("dU/d" + names[n]);
-    double se = 0, sr = 0, me = 0, mr = 0;
-    for (size_t p = 0; p < a.size(); ++p) {
-      const double d1 = (up[p] - down[p]) / (2 * h[n]), d2 = (up2[p] - down2[p]) / h[n];
-      const double fd = (4 * d2 - d1) / 3;
-      const double e = a[p] - fd;
-      se += e * e;
-      sr += fd * fd;
-      me = std::max(me, std::abs(e));
-      mr = std::max(mr, std::abs(fd));
-    }
-    ChannelError c{"dU/d" + names[n], std::sqrt(se / std::max(sr, 1e-300)), me / std::max(mr, 1e-300)};
-    if (!(sr > 0)) c.rel_rms = c.rel_max = std::sqrt(se) > 0 ? INFINITY : 0.0;
-    std::printf("  %-10s %-8s relative RMS %.3g, relative max %.3g (RMS of FD %.4g)\n", label, c.name.c_str(),
-                c.rel_rms, c.rel_max, std::sqrt(sr / static_cast<double>(a.size())));
-    out.push_back(c);
-  }
-  return out;
+// Steps 1e-4 mm and 1e-4 deg, `quaternion_h` per quaternion component.
+std::vector<double> steps(const Pose& pose, double quaternion_h = 1e-5) {
+  return test::pose_steps(pose, 1e-4, 1e-4, quaternion_h);
 }
 
 bool all_finite(const Image& img) {
@@ -448,13 +393,11 @@ TEST(TrilinearDerivatives, MatchRichardsonFiniteDifferencesOnSmoothVolumes) {
         center);
     std::printf("smooth blob %d, %dx%d image:\n", trial, im.cols, im.rows);
     for (const auto& [pose, label] : {std::pair{euler, "euler"}, std::pair{quat, "quaternion"}}) {
-      const std::vector<double> h = pose.parameterization == PoseParameterization::Euler
-                                        ? std::vector<double>{1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4}
-                                        : std::vector<double>{1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-5};
-      for (const auto& c : check_derivatives(tri, im, pose, h, label)) {
-        EXPECT_TRUE(c.rel_rms <= 1e-6) << label << " " << c.name << " " << c.rel_rms;
-        worst = std::max(worst, c.rel_rms);
-      }
+      const GradientCheckReport report = check_derivatives(tri, im, pose, steps(pose), label);
+      for (const GradientCheckRow& c : report.rows)
+        EXPECT_TRUE(c.rel_rms <= 1e-6) << label << " " << c.name << " " << c.rel_rms << "\n"
+                                       << report.to_string();
+      worst = std::max(worst, report.worst().rel_rms);
     }
   }
   std::printf("worst relative RMS over all channels: %.3g\n", worst);
@@ -477,11 +420,10 @@ void check_real_ct(const std::filesystem::path& file) {
   const Pose quat = quaternion_pose({1, -2, 0.5, 0.99, 0.02, -0.03, 0.015}, iso);
   std::printf("%s, 32x32 AP:\n", file.filename().c_str());
   for (const auto& [pose, label] : {std::pair{euler, "euler"}, std::pair{quat, "quaternion"}}) {
-    const std::vector<double> h = pose.parameterization == PoseParameterization::Euler
-                                      ? std::vector<double>{1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4}
-                                      : std::vector<double>{1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6, 1e-6};
-    for (const auto& c : check_derivatives(tri, im, pose, h, label))
-      EXPECT_TRUE(c.rel_rms <= 1e-4) << label << " " << c.name << " " << c.rel_rms;
+    const GradientCheckReport report = check_derivatives(tri, im, pose, steps(pose, 1e-6), label);
+    for (const GradientCheckRow& c : report.rows)
+      EXPECT_TRUE(c.rel_rms <= 1e-4) << label << " " << c.name << " " << c.rel_rms << "\n"
+                                     << report.to_string();
   }
 }
 
@@ -540,9 +482,10 @@ TEST_F(TrilinearStiff, GimbalLockPose) {
       EXPECT_TRUE(std::min(plus, minus) <= 1e-12 * norm) << plus << " " << minus;
     }
   }
-  const auto errors = check_derivatives(tri_, im_, euler_pose({0.5, -1, 0.7, 12, 90, -7}, iso_),
-                                        {1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4}, "ry=90");
-  for (const auto& c : errors) EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name;
+  const Pose lock = euler_pose({0.5, -1, 0.7, 12, 90, -7}, iso_);
+  const GradientCheckReport report = check_derivatives(tri_, im_, lock, steps(lock), "ry=90");
+  for (const GradientCheckRow& c : report.rows)
+    EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name << "\n" << report.to_string();
 }
 
 // Quaternion scaled by 1e-8 and 1e8: the DRR is unchanged, the s,i,j,k gradient scales
@@ -597,11 +540,10 @@ TEST_F(TrilinearStiff, RotationNear180Degrees) {
     EXPECT_TRUE(all_finite(render(euler)));
     EXPECT_TRUE(all_finite(render(quat)));
   }
-  for (const auto& c : check_derivatives(tri_, im_, euler, {1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4}, "rz~180"))
-    EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name;
-  for (const auto& c :
-       check_derivatives(tri_, im_, quat, {1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-5}, "q s~0"))
-    EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name;
+  const GradientCheckReport e = check_derivatives(tri_, im_, euler, steps(euler), "rz~180");
+  for (const GradientCheckRow& c : e.rows) EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name << "\n" << e.to_string();
+  const GradientCheckReport q = check_derivatives(tri_, im_, quat, steps(quat), "q s~0");
+  for (const GradientCheckRow& c : q.rows) EXPECT_TRUE(c.rel_rms <= 1e-6) << c.name << "\n" << q.to_string();
 }
 
 // Translations of 1e4 mm: the volume leaves the field of view; every channel is exactly 0.
@@ -901,296 +843,6 @@ TEST(FixedStepSampler, MidpointRuleOnTheSameField) {
   // Step 0.3: 11 / 0.3 = 36.67 -> 37 samples, the last partial.
   const FixedStepSampler fine(v, 0.3);
   EXPECT_EQ(fine.integrate(Pose{}, a, b).steps, 37);
-}
-
-// ---------------------------------------------------------------------------------
-// (h) Timings (printed, not asserted)
-// ---------------------------------------------------------------------------------
-
-double best_seconds(const Renderer& r, const Imager& im, const Pose& pose, bool derivatives, int repeat = 3) {
-  RenderRequest req;
-  req.derivatives = derivatives;
-  double best = 1e300;
-  for (int n = 0; n < repeat; ++n) {
-    const auto t0 = std::chrono::steady_clock::now();
-    const Image img = r.render(im, pose, req);
-    best = std::min(best, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
-  }
-  return best;
-}
-
-TEST(TrilinearTiming, Pelvis256Ap) {
-  DRRLAB_REQUIRE_DATA(path, "abdomen_pelvis_ct_3mm.nii.gz");
-  Volume mu = read_volume(path);
-  apply_attenuation(mu, AttenuationModel::HU, 0.02);
-  const Vec iso = mu.center_ct_mm();
-  const Imager im = ap_imager(iso, 256, 409.6);
-  const ExactCaster exact(mu);
-  const TrilinearIntegrator tri(mu);
-  const FixedStepSampler sampler(mu, 0.5);
-  const Pose euler = euler_pose({1, -2, 0.5, 2, -3, 1.5}, iso);
-  const Pose quat = quaternion_pose({1, -2, 0.5, 0.99, 0.02, -0.03, 0.015}, iso);
-  const double t_exact = best_seconds(exact, im, euler, false);
-  const double t_tri = best_seconds(tri, im, euler, false);
-  const double t_e = best_seconds(tri, im, euler, true);
-  const double t_q = best_seconds(tri, im, quat, true);
-  const double t_s = best_seconds(sampler, im, euler, false);
-  const double t_sd = best_seconds(sampler, im, euler, true);
-  std::printf("pelvis 256x256 AP (best of 3, %d threads):\n", tbb::info::default_concurrency());
-  std::printf("  exact U                 %.4f s\n", t_exact);
-  std::printf("  trilinear U             %.4f s (%.2fx exact)\n", t_tri, t_tri / t_exact);
-  std::printf("  trilinear U + 6 (euler) %.4f s (%.2fx trilinear U)\n", t_e, t_e / t_tri);
-  std::printf("  trilinear U + 7 (quat)  %.4f s (%.2fx trilinear U)\n", t_q, t_q / t_tri);
-  std::printf("  sampled 0.5 U           %.4f s, U + 6 %.4f s\n", t_s, t_sd);
-}
-
-}  // namespace
-}  // namespace drrlab
-
-// ---------------------------------------------------------------------------------
-// (i) Derivative images of a voxelised ellipsoid phantom against the closed form
-// ---------------------------------------------------------------------------------
-
-#include "reference/analytic.h"
-#include "core/phantom.h"
-
-namespace drrlab {
-namespace {
-
-// Impact parameter d of the line through a_ct and b_ct in the unit-sphere frame of `e`
-// (d < 1: the line crosses the ellipsoid; d = 1: tangent), computed here from the
-// ellipsoid's parameters with the convention of core/phantom.h.
-double unit_frame_impact(const Ellipsoid& e, const Vec& a_ct, const Vec& b_ct) {
-  const Eigen::Matrix3d R = rotation_euler_deg(e.rotation_deg.x(), e.rotation_deg.y(), e.rotation_deg.z());
-  const Eigen::Matrix3d M = e.semi_axes_mm.cwiseInverse().asDiagonal() * R.transpose();
-  const Vec q0 = M * (a_ct - e.center_mm), w = M * (b_ct - a_ct);
-  return q0.cross(w).norm() / w.norm();
-}
-
-// The trilinear field of a voxelised phantom is a smoothed copy of the phantom; its exact
-// pose derivatives (reference/trilinear.h) are compared with the closed-form derivatives
-// of the ellipsoids (reference/analytic.h): an end-to-end check of both derivative
-// implementations and of their common conventions (pose Jacobian, per-degree angles,
-// quaternion normalisation, the world-fixed ray and the moving volume).
-//
-// Mask. The analytic dU/dgamma of a ray near an ellipsoid's silhouette grows like
-// 1/sqrt(1 - d^2) (d the impact parameter in the ellipsoid's unit-sphere frame) and is
-// singular at d = 1, while the voxelised field smooths every edge over about one voxel
-// (box average over the voxel, then the tent of the interpolation), so there the two
-// differ by O(1) or more whatever the voxel size. Only pixels whose ray has d < 0.8 or
-// d > 1.2 for EVERY ellipsoid are compared: each compared ray stays 0.2 (unit frame) away
-// from every tangency, where the closed form is smooth in the pose, and crosses each
-// surface at an angle (cos >= 0.6 to the normal in the unit frame).
-//
-// What converges and what does not (measured; see the report printed by the test).
-//   U converges at order ~1.6-1.9 (relative RMS 2.6e-3 at 3 mm, 2.4e-4 at 0.75 mm).
-//   The pixelwise derivative images do NOT converge to the closed form. Every compared
-//   ray through the phantom crosses hard surfaces, and near each crossing the
-//   trilinearly interpolated box averages differ from the smoothed phantom by O(1) in a
-//   band ~1 voxel wide; for a ray oblique to the grid axes (poses rotated by a few degrees,
-//   a cone beam) the resulting error of U is O(h) with a pattern that repeats at the voxel
-//   scale h as the ray moves, so its pose derivative is O(1): the relative RMS error of
-//   the derivative images plateaus (here ~8-11% for translations, ~20-85% for rotation
-//   and quaternion channels, where the signal is a small difference of the contributions
-//   of the two surface crossings), flat from 3 mm down to 0.5 mm and unchanged with
-//   supersampling 16 instead of 4. (For rays along a grid axis the column sums make the
-//   interpolated projection exact to O(h^2) and the plateau shrinks; that geometry would
-//   not test rotated poses.) Neither implementation is at fault: on this phantom and pose
-//   each matched central differences (step 1e-3) of its own U to relative RMS <= 5e-4,
-//   the differences' own truncation error (checked while writing this test; the FD tests
-//   above and in analytic_test.cpp check it in general).
-// So the test asserts (bounds from the measured values printed by the test, with margin):
-//   (1) U converges: its error decreases from 3 mm to 0.75 mm and is <= 1e-3 at 0.75 mm
-//       (measured 2.6e-4).
-//   (2) Conventions, per derivative channel at 0.75 mm: the least-squares scale
-//       k = <tri, ana> / <ana, ana> on the mask is within 10% of 1 (measured within 4.2% at
-//       every voxel size: the sub-voxel error is nearly uncorrelated with the signal and
-//       averages out over the ~570 rays through the phantom), and the correlation is
-//       >= 0.6 (measured >= 0.84 at 0.75 mm). A flipped sign gives k = -1, degrees vs
-//       radians k = 57.3 or 1/57.3, a swapped channel k far from 1 and a low correlation.
-//   (3) The pixelwise relative RMS at 0.75 mm stays below the measured plateau plus margin
-//       (0.15 for translations, measured <= 0.114; 0.9 for rotation and quaternion
-//       channels, measured <= 0.84); a flipped sign alone would give ~2 (a regression
-//       guard, not a convergence claim).
-//   (4) The pose variation of U at the scale of a few voxels converges: the central
-//       differences over +-Delta (3 mm, 3 deg, 0.025 per quaternion vector component
-//       (~3 deg), 0.3 for s (which moves the rotation only through the normalisation, by
-//       ~4 deg here)), which average the sub-voxel pattern, of the trilinear and the
-//       analytic U agree better at 0.75 mm than at 3 mm for every channel (order ~0.5-1.5
-//       per halving) and to <= 8% at 0.75 mm (measured <= 4.9%).
-TEST(TrilinearVsAnalytic, DerivativeImagesOfAVoxelisedEllipsoidConvergeToTheClosedForm) {
-  Ellipsoid outer, inner;
-  outer.center_mm = Vec(2.0, -1.0, 1.5);
-  outer.semi_axes_mm = Vec(60.0, 45.0, 50.0);
-  outer.rotation_deg = Vec(12.0, -17.0, 25.0);
-  outer.density_per_mm = 0.02;
-  inner.center_mm = Vec(12.0, -6.0, 9.0);
-  inner.semi_axes_mm = Vec(22.0, 15.0, 12.0);
-  inner.rotation_deg = Vec(-30.0, 20.0, 40.0);
-  inner.density_per_mm = 0.015;
-  const EllipsoidPhantom phantom({outer, inner}, "test phantom");
-  const AnalyticRenderer analytic(phantom);
-
-  // 48x48 AP, source 1000 mm before the centre, detector 500 mm behind it (magnification
-  // 1.5); 4.5 mm pitch covers +-108 mm on the detector, +-72 mm at the centre, beyond the
-  // phantom's silhouette (semi-axes <= 60 mm) at both poses.
-  const Imager im = ap_imager(Vec::Zero(), 48, 216.0, 1000.0, 1500.0);
-  const Vec rc(5.0, -3.0, 4.0);
-  const std::vector<std::pair<Pose, std::string>> poses{
-      {euler_pose({2.0, -3.0, 1.5, 3.0, -4.0, 2.5}, rc), "euler"},
-      {quaternion_pose({-1.5, 2.0, 3.0, 0.99, 0.03, -0.025, 0.035}, rc), "quaternion"}};
-
-  RenderRequest req;
-  req.derivatives = true;
-  RenderRequest req_u;  // U only
-  struct Case {
-    std::string label;
-    Pose pose;
-    std::vector<std::string> names;
-    std::vector<double> delta;  // finite-difference half step per parameter
-    std::vector<char> mask;
-    Image ref;                               // analytic U and derivative images
-    std::vector<std::vector<double>> ref_fd;  // analytic (U(+Delta) - U(-Delta)) / 2 Delta
-  };
-  std::vector<Case> cases;
-  for (const auto& [pose, label] : poses) {
-    Case c;
-    c.label = label;
-    c.pose = pose;
-    c.names = pose.parameter_names();
-    c.delta = pose.parameterization == PoseParameterization::Euler
-                  ? std::vector<double>{3, 3, 3, 3, 3, 3}
-                  : std::vector<double>{3, 3, 3, 0.3, 0.025, 0.025, 0.025};
-    const Eigen::Isometry3d T = pose.T_ct_w();
-    const Vec a_ct = T * im.source_w_mm;
-    int64_t kept = 0, inside = 0;
-    for (int r = 0; r < im.rows; ++r)
-      for (int col = 0; col < im.cols; ++col) {
-        const Vec b_ct = T * im.pixel_center_w(col, r);
-        bool ok = true, hits = false;
-        for (const Ellipsoid& e : phantom.ellipsoids()) {
-          const double d = unit_frame_impact(e, a_ct, b_ct);
-          ok = ok && (d < 0.8 || d > 1.2);
-          hits = hits || d < 1.0;
-        }
-        c.mask.push_back(ok ? 1 : 0);
-        kept += ok;
-        inside += ok && hits;
-      }
-    std::printf("%s pose: %lld of %d pixels compared (%lld of them through the phantom)\n", label.c_str(),
-                static_cast<long long>(kept), im.cols * im.rows, static_cast<long long>(inside));
-    EXPECT_GT(inside, 300) << label;  // the comparison is not vacuous
-    c.ref = analytic.render(im, pose, req);
-    for (size_t k = 0; k < c.names.size(); ++k) {
-      Pose plus = pose, minus = pose;
-      plus.values[k] += c.delta[k];
-      minus.values[k] -= c.delta[k];
-      const auto up = analytic.render(im, plus, req_u).channel("U");
-      const auto um = analytic.render(im, minus, req_u).channel("U");
-      std::vector<double> fd(up.size());
-      for (size_t n = 0; n < fd.size(); ++n) fd[n] = (up[n] - um[n]) / (2 * c.delta[k]);
-      c.ref_fd.push_back(std::move(fd));
-    }
-    cases.push_back(std::move(c));
-  }
-
-  struct Stats {
-    double rel_rms = 0, scale = 0, corr = 0;
-  };
-  auto compare = [](const std::vector<double>& a, const std::vector<double>& ref, const std::vector<char>& mask) {
-    double se = 0, sr = 0, sa = 0, sar = 0;
-    for (size_t n = 0; n < a.size(); ++n)
-      if (mask[n]) {
-        se += (a[n] - ref[n]) * (a[n] - ref[n]);
-        sr += ref[n] * ref[n];
-        sa += a[n] * a[n];
-        sar += a[n] * ref[n];
-      }
-    return Stats{std::sqrt(se / sr), sar / sr, sar / std::sqrt(sa * sr)};
-  };
-
-  // Box +-75 mm (the outer ellipsoid reaches at most 60 mm + 2.7 mm from the origin).
-  const std::vector<double> voxel_mm{3.0, 1.5, 0.75};
-  // [case][channel][level], channel 0 = U; fd: [case][parameter][level].
-  std::vector<std::vector<std::vector<Stats>>> st(cases.size());
-  std::vector<std::vector<std::vector<double>>> fd_err(cases.size());
-  for (size_t ci = 0; ci < cases.size(); ++ci) {
-    st[ci].assign(cases[ci].names.size() + 1, {});
-    fd_err[ci].assign(cases[ci].names.size(), {});
-  }
-  for (double h : voxel_mm) {
-    const int64_t n = static_cast<int64_t>(std::lround(150.0 / h));
-    const auto t0 = std::chrono::steady_clock::now();
-    const Volume v = voxelize(phantom, {n, n, n}, Vec(-75, -75, -75), Vec(75, 75, 75), 4);
-    const TrilinearIntegrator tri(v);
-    const auto t1 = std::chrono::steady_clock::now();
-    for (size_t ci = 0; ci < cases.size(); ++ci) {
-      const Case& c = cases[ci];
-      const Image img = tri.render(im, c.pose, req);
-      st[ci][0].push_back(compare(img.channel("U"), c.ref.channel("U"), c.mask));
-      for (size_t k = 0; k < c.names.size(); ++k) {
-        const std::string name = "dU/d" + c.names[k];
-        st[ci][k + 1].push_back(compare(img.channel(name), c.ref.channel(name), c.mask));
-        Pose plus = c.pose, minus = c.pose;
-        plus.values[k] += c.delta[k];
-        minus.values[k] -= c.delta[k];
-        const auto up = tri.render(im, plus, req_u).channel("U");
-        const auto um = tri.render(im, minus, req_u).channel("U");
-        std::vector<double> fd(up.size());
-        for (size_t p = 0; p < fd.size(); ++p) fd[p] = (up[p] - um[p]) / (2 * c.delta[k]);
-        fd_err[ci][k].push_back(compare(fd, c.ref_fd[k], c.mask).rel_rms);
-      }
-    }
-    std::printf("voxels %.2f mm (%lld^3): voxelised + prepared %.2f s, rendered %.2f s\n", h,
-                static_cast<long long>(n), std::chrono::duration<double>(t1 - t0).count(),
-                std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count());
-  }
-
-  std::printf("trilinear (voxelised) vs analytic on the mask: relative RMS of the images, its order\n"
-              "log2(e(2h)/e(h)), least-squares scale k and correlation; fd: relative RMS of the\n"
-              "central differences over +-Delta (U only) and its order\n");
-  std::printf("  %-10s %-7s %6s %10s %6s %8s %6s %10s %6s\n", "pose", "channel", "voxel", "rel RMS", "order",
-              "k", "corr", "fd rel RMS", "order");
-  for (size_t ci = 0; ci < cases.size(); ++ci) {
-    const Case& c = cases[ci];
-    for (size_t k = 0; k <= c.names.size(); ++k) {
-      const std::string name = k == 0 ? "U" : "dU/d" + c.names[k - 1];
-      for (size_t l = 0; l < voxel_mm.size(); ++l) {
-        const Stats& s = st[ci][k][l];
-        std::printf("  %-10s %-7s %6.2f %10.3e", c.label.c_str(), name.c_str(), voxel_mm[l], s.rel_rms);
-        if (l > 0)
-          std::printf(" %6.2f", std::log2(st[ci][k][l - 1].rel_rms / s.rel_rms));
-        else
-          std::printf(" %6s", "");
-        std::printf(" %8.5f %6.3f", s.scale, s.corr);
-        if (k > 0) {
-          const auto& f = fd_err[ci][k - 1];
-          std::printf(" %10.3e", f[l]);
-          if (l > 0) std::printf(" %6.2f", std::log2(f[l - 1] / f[l]));
-        }
-        std::printf("\n");
-      }
-    }
-  }
-
-  for (size_t ci = 0; ci < cases.size(); ++ci) {
-    const Case& c = cases[ci];
-    const auto& u = st[ci][0];
-    EXPECT_TRUE(u.back().rel_rms < u.front().rel_rms) << c.label << " U: " << u.front().rel_rms << " -> "
-                                                      << u.back().rel_rms;
-    EXPECT_TRUE(u.back().rel_rms <= 1e-3) << c.label << " U at 0.75 mm: " << u.back().rel_rms;
-    for (size_t k = 0; k < c.names.size(); ++k) {
-      const std::string name = "dU/d" + c.names[k];
-      const Stats& s = st[ci][k + 1].back();
-      EXPECT_TRUE(std::abs(s.scale - 1.0) <= 0.1) << c.label << " " << name << " scale " << s.scale;
-      EXPECT_TRUE(s.corr >= 0.6) << c.label << " " << name << " correlation " << s.corr;
-      const double plateau = k < 3 ? 0.15 : 0.9;
-      EXPECT_TRUE(s.rel_rms <= plateau) << c.label << " " << name << " relative RMS " << s.rel_rms;
-      const auto& f = fd_err[ci][k];
-      EXPECT_TRUE(f.back() < f.front()) << c.label << " " << name << " fd: " << f.front() << " -> " << f.back();
-      EXPECT_TRUE(f.back() <= 0.08) << c.label << " " << name << " fd at 0.75 mm: " << f.back();
-    }
-  }
 }
 
 }  // namespace

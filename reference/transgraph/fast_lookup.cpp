@@ -2,10 +2,10 @@
 #include "reference/transgraph/fast_lookup.h"
 
 #include <algorithm>
-#include <cmath>
-#include <limits>
 #include <atomic>
+#include <cmath>
 #include <cstdio>
+#include <limits>
 
 #include "reference/transgraph/transgraph.h"
 
@@ -22,10 +22,12 @@ void build_index(TransgraphOffsetMajor& om) {
   constexpr int64_t kMax = std::numeric_limits<int32_t>::max() - 64;
   const size_t nK = om.ni.size(), nL = om.nj.size();
   om.fast_ok = false;
-  for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E, &om.colG, &om.rowG})
+  for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E,
+                  &om.colG, &om.rowG})
     v->clear();
   om.E_pitch = 0;
-  if (nK < 2 || nL < 2 || om.i0.size() != nK || om.j0.size() != nL || om.pi.size() < nK || om.pj.size() < nL) return;
+  if (nK < 2 || nL < 2 || om.i0.size() != nK || om.j0.size() != nL || om.pi.size() < nK || om.pj.size() < nL)
+    return;
   auto fill = [](std::vector<int32_t>& v, size_t n, auto&& f) {
     v.assign(n + 16, 0);
     for (size_t q = 0; q < n; ++q) {
@@ -58,7 +60,8 @@ void build_index(TransgraphOffsetMajor& om) {
       }
   }
   // Groups of n consecutive offsets: the columns (rows) storing all of them. Past the padded arrays: empty.
-  auto groups = [](const std::vector<int32_t>& A, const std::vector<int32_t>& N, int nmax, std::vector<int32_t>& G) {
+  auto groups = [](const std::vector<int32_t>& A, const std::vector<int32_t>& N, int nmax,
+                   std::vector<int32_t>& G) {
     const size_t pitch = A.size();
     G.assign(2 * pitch * static_cast<size_t>(nmax - 1), 0);
     for (int n = 2; n <= nmax; ++n)
@@ -66,7 +69,8 @@ void build_index(TransgraphOffsetMajor& om) {
         int64_t lo = 0, hi = -1;
         if (q + n <= pitch) {
           lo = std::numeric_limits<int64_t>::min(), hi = std::numeric_limits<int64_t>::max();
-          for (int d = 0; d < n; ++d) lo = std::max<int64_t>(lo, A[q + d]), hi = std::min<int64_t>(hi, int64_t{A[q + d]} + N[q + d]);
+          for (int d = 0; d < n; ++d)
+            lo = std::max<int64_t>(lo, A[q + d]), hi = std::min<int64_t>(hi, int64_t{A[q + d]} + N[q + d]);
         }
         G[2 * ((n - 2) * pitch + q)] = static_cast<int32_t>(lo);
         G[2 * ((n - 2) * pitch + q) + 1] = static_cast<int32_t>(std::max<int64_t>(hi, -1));
@@ -77,7 +81,8 @@ void build_index(TransgraphOffsetMajor& om) {
     groups(om.rowA, om.rowN, 3, om.rowG);
   }
   if (!ok) {
-    for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E, &om.colG, &om.rowG})
+    for (auto* v : {&om.colA, &om.colN, &om.colM, &om.colP, &om.rowA, &om.rowN, &om.rowM, &om.rowP, &om.E,
+                    &om.colG, &om.rowG})
       v->clear();
     om.E_pitch = 0;
     return;
@@ -96,8 +101,12 @@ bool make_table(const TransgraphTable& tb, Table* out) {
   t.ns = tb.ns, t.nt = tb.nt;
   t.nK = static_cast<int32_t>(om.ni.size()), t.nL = static_cast<int32_t>(om.nj.size());
   switch (tb.value_type) {
-    case TransgraphValueType::kFloat32: t.type = 0, t.v32 = tb.values; break;
-    case TransgraphValueType::kFloat16: t.type = 1, t.v16 = tb.values16; break;
+    case TransgraphValueType::kFloat32:
+      t.type = 0, t.v32 = tb.values;
+      break;
+    case TransgraphValueType::kFloat16:
+      t.type = 1, t.v16 = tb.values16;
+      break;
     case TransgraphValueType::kQuantised16:
       t.type = 2, t.v16 = tb.values16;
       t.q_scale = static_cast<float>(tb.value_scale), t.q_offset = static_cast<float>(tb.value_offset);
@@ -119,15 +128,16 @@ namespace {
 constexpr float kMarginT = 2e-5f;
 
 double det3(const double* a, const double* b, const double* d) {
-  return a[0] * (b[1] * d[2] - b[2] * d[1]) - a[1] * (b[0] * d[2] - b[2] * d[0]) + a[2] * (b[0] * d[1] - b[1] * d[0]);
+  return a[0] * (b[1] * d[2] - b[2] * d[1]) - a[1] * (b[0] * d[2] - b[2] * d[0]) +
+         a[2] * (b[0] * d[1] - b[1] * d[0]);
 }
 
 // The silhouette of the box [lo, hi] (relative to the source) through the pixel frame c = [X0 Xu Xv]
 // (det: its determinant); false (n = 0) when a corner is not at t > 1e-6. t_lo, t_hi: the corners'
 // extreme t (a point's t along every pixel's segment is an affine function of the point, so the box's
 // points lie in [t_lo, t_hi]).
-bool silhouette(const double* const c[3], double det, const double lo[3], const double hi[3], Frame::Silhouette* s,
-                double* t_lo, double* t_hi) {
+bool silhouette(const double* const c[3], double det, const double lo[3], const double hi[3],
+                Frame::Silhouette* s, double* t_lo, double* t_hi) {
   s->n = 0;
   double pc[8], pr[8];
   *t_lo = std::numeric_limits<double>::infinity(), *t_hi = -*t_lo;
@@ -147,7 +157,8 @@ bool silhouette(const double* const c[3], double det, const double lo[3], const 
   // Convex hull (Andrew's monotone chain), counter-clockwise.
   int order[8];
   for (int n = 0; n < 8; ++n) order[n] = n;
-  std::sort(order, order + 8, [&](int a, int b) { return pc[a] < pc[b] || (pc[a] == pc[b] && pr[a] < pr[b]); });
+  std::sort(order, order + 8,
+            [&](int a, int b) { return pc[a] < pc[b] || (pc[a] == pc[b] && pr[a] < pr[b]); });
   auto cross = [&](int o, int a, int b) {
     return (pc[a] - pc[o]) * (pr[b] - pr[o]) - (pr[a] - pr[o]) * (pc[b] - pc[o]);
   };
@@ -175,7 +186,6 @@ bool silhouette(const double* const c[3], double det, const double lo[3], const 
   return true;
 }
 
-
 }  // namespace
 
 void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi) {
@@ -190,8 +200,8 @@ void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi) {
   *lo = a, *hi = b;
 }
 
-void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3], const double Xu[3],
-                    const double Xv[3], int cols, int rows) {
+void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3],
+                    const double Xu[3], const double Xv[3], int cols, int rows) {
   fr.outer.n = fr.inner.n = 0;
   const double* c[3] = {X0, Xu, Xv};
   const double det = det3(c[0], c[1], c[2]);
@@ -205,7 +215,8 @@ void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], c
   double len = 0;
   for (int n = 0; n < 4; ++n) {
     const double u = (n & 1) ? cols - 1 : 0, v = (n & 2) ? rows - 1 : 0;
-    const double X[3] = {X0[0] + u * Xu[0] + v * Xv[0], X0[1] + u * Xu[1] + v * Xv[1], X0[2] + u * Xu[2] + v * Xv[2]};
+    const double X[3] = {X0[0] + u * Xu[0] + v * Xv[0], X0[1] + u * Xu[1] + v * Xv[1],
+                         X0[2] + u * Xu[2] + v * Xv[2]};
     len = std::max(len, norm(X));
   }
   const double delta = 0.05 + 2.0 * kMarginT * len;
@@ -215,7 +226,8 @@ void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], c
   }
   double box_t_lo, box_t_hi;
   Frame::Silhouette whole;
-  if (!silhouette(c, det, lo, hi, &whole, &box_t_lo, &box_t_hi) || !(box_t_lo > 1e-3 && box_t_hi < 1 - 1e-3)) return;
+  if (!silhouette(c, det, lo, hi, &whole, &box_t_lo, &box_t_hi) || !(box_t_lo > 1e-3 && box_t_hi < 1 - 1e-3))
+    return;
   for (int a = 0; a < 3; ++a) lo[a] += delta, hi[a] -= delta;
   (void)silhouette(c, det, lo, hi, &fr.inner, &t_lo, &t_hi);
 }
@@ -225,7 +237,8 @@ void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], c
 bool available() {
   __builtin_cpu_init();
   return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-         __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("f16c");
+         __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") &&
+         __builtin_cpu_supports("f16c");
 }
 
 // GCC 12's avx512fintrin.h trips -W(maybe-)uninitialized in _mm512_undefined_* helpers.
@@ -246,7 +259,8 @@ namespace {
 // the address is computed as an integer, not by pointer arithmetic.
 template <class T>
 inline const char* prefetch_address(const T* base, int64_t e) {
-  return reinterpret_cast<const char*>(reinterpret_cast<uintptr_t>(base) + static_cast<uintptr_t>(e * int64_t{sizeof(T)}));
+  return reinterpret_cast<const char*>(reinterpret_cast<uintptr_t>(base) +
+                                       static_cast<uintptr_t>(e * int64_t{sizeof(T)}));
 }
 
 // The lane of v that the broadcast index `lane` names (a permute, not a store and reload: a wide store
@@ -283,8 +297,8 @@ DRRLAB_TGFAST_INLINE PairLookup pair_lookup(__m512i k, __mmask16 m) {
   p.w = kmin;
   p.rel0 = _mm512_sub_epi32(k, _mm512_set1_epi32(kmin));
   p.rel1 = _mm512_add_epi32(p.rel0, _mm512_set1_epi32(1));
-  p.window = std::max(a, b) - kmin <= 14 &&
-             _mm512_mask_cmpgt_epu32_mask(m, p.rel0, _mm512_set1_epi32(14)) == 0;  // unsigned: rel0 < 0 fails too
+  p.window = std::max(a, b) - kmin <= 14 && _mm512_mask_cmpgt_epu32_mask(m, p.rel0, _mm512_set1_epi32(14)) ==
+                                                0;  // unsigned: rel0 < 0 fails too
   p.k0 = k;
   p.k1 = _mm512_add_epi32(k, _mm512_set1_epi32(1));
   return p;
@@ -300,7 +314,6 @@ DRRLAB_TGFAST_INLINE void lookup(const PairLookup& p, const int32_t* table, __m5
     *at1 = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), p.m, p.k1, table, 4);
   }
 }
-
 
 // 32 16-bit values from element e of a 16-bit table (the elements outside the table read as 0).
 DRRLAB_TGFAST_INLINE __m512i load32(const Table& tb, int64_t e) {
@@ -330,8 +343,8 @@ DRRLAB_TGFAST_INLINE void decode16(const Table& tb, __m512i w, __m512* lo, __m51
 // (eight loads and eight word permutes; neighbouring pixels usually share (k, l, j), about two groups
 // per 16 pixels). iw2: the words i (low half) and i + 1 (high half) of the lanes.
 DRRLAB_TGFAST_INLINE void load_cells16(const Table& tb, __mmask16 ok, const __m512i* rb, const __m512i* cn,
-                                              __m512i i, __m512i k, __m512i l, __m512i j, __m512i iw2,
-                                              __m512i w[4][2]) {
+                                       __m512i i, __m512i k, __m512i l, __m512i j, __m512i iw2,
+                                       __m512i w[4][2]) {
   for (int b = 0; b < 4; ++b) w[b][0] = w[b][1] = _mm512_setzero_si512();
   for (__mmask16 rem = ok; rem;) {
     const __m512i lane = _mm512_set1_epi32(__builtin_ctz(rem));
@@ -365,15 +378,15 @@ DRRLAB_TGFAST_INLINE void load_cells16(const Table& tb, __mmask16 ok, const __m5
 // of the fetch (fetch_block): no data-dependent branch inside a block.
 enum LaneSet { kK1, kK2, kL1, kJ1, kJ2 };
 struct BlockPlan {
-  __m512i perm;        // words i - i0 (low half) and i + 1 - i0 (high half)
+  __m512i perm;                   // words i - i0 (low half) and i + 1 - i0 (high half)
   alignas(64) int32_t e[16];      // e[4 a + b] (b < 3): element of value (i0, j0) of image (k0 + a, l0 + b)
   alignas(16) int32_t stride[4];  // row stride of the images of offset k0 + a
-  __m512i rel;         // i - i0 (float32 tables)
+  __m512i rel;                    // i - i0 (float32 tables)
   // The lanes at k0 + 1 or more, k0 + 2, l0 + 1, j0 + 1 or more, j0 + 2 (index kK1 ... kJ2): as lanes (q)
   // and on both word halves (w, 16-bit tables).
   __mmask16 q[5];
   __mmask32 w[5];
-  int shape;           // sj + 3 sl + 6 sk
+  int shape;  // sj + 3 sl + 6 sk
   // Element of row j0 + r of image (k0 + a, l0 + b) at column i0.
   int64_t at(int a, int b, int r) const { return int64_t{e[4 * a + b]} + int64_t{r} * stride[a]; }
 };
@@ -399,10 +412,10 @@ DRRLAB_TGFAST_INLINE bool plan_block(const Table& tb, const Front& F, bool is16,
   if (_mm_movemask_ps(_mm_castsi128_ps(_mm_cmpgt_epi32(span, _mm_setr_epi32(30, 2, 2, 1))))) return false;
   const int32_t i0 = _mm_cvtsi128_si32(lo), j0 = _mm_extract_epi32(lo, 1), k0 = _mm_extract_epi32(lo, 2),
                 l0 = _mm_extract_epi32(lo, 3);
-  const int32_t si = _mm_cvtsi128_si32(span), sj = _mm_extract_epi32(span, 1), sk = _mm_extract_epi32(span, 2),
-                sl = _mm_extract_epi32(span, 3);
-  // Stored: columns i0 .. i0 + si + 1 of offsets k0 .. k0 + 1 + sk, rows j0 .. j0 + 1 + sj of l0 .. l0 + 1 + sl
-  // (the group tables).
+  const int32_t si = _mm_cvtsi128_si32(span), sj = _mm_extract_epi32(span, 1),
+                sk = _mm_extract_epi32(span, 2), sl = _mm_extract_epi32(span, 3);
+  // Stored: columns i0 .. i0 + si + 1 of offsets k0 .. k0 + 1 + sk, rows j0 .. j0 + 1 + sj of l0 .. l0 + 1 +
+  // sl (the group tables).
   const int32_t* gk = tb.colG + 2 * (sk * tb.G_pitch_k + k0);
   const int32_t* gl = tb.rowG + 2 * (sl * tb.G_pitch_l + l0);
   if ((i0 < gk[0]) | (i0 + si + 1 >= gk[1]) | (j0 < gl[0]) | (j0 + 1 + sj >= gl[1])) return false;
@@ -425,14 +438,17 @@ DRRLAB_TGFAST_INLINE bool plan_block(const Table& tb, const Front& F, bool is16,
   const __m128i stride = _mm_loadu_si128(reinterpret_cast<const __m128i*>(tb.colN + k0));  // padded by 16
   const __m512i by_a = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
   const __m512i stride_a = _mm512_permutexvar_epi32(by_a, _mm512_castsi128_si512(stride));
-  const __m512i e = _mm512_add_epi32(Ev, _mm512_add_epi32(_mm512_set1_epi32(i0),
-                                                           _mm512_mullo_epi32(stride_a, _mm512_set1_epi32(j0))));
+  const __m512i e = _mm512_add_epi32(
+      Ev, _mm512_add_epi32(_mm512_set1_epi32(i0), _mm512_mullo_epi32(stride_a, _mm512_set1_epi32(j0))));
   // Every window the fetch loads (a < 2 + sk, b < 2 + sl, rows to j0 + 1 + sj) inside the table: they start
   // at stored values, so only the last can run past the end; such a block takes the general path. (Values
   // fit in int32: make_table.)
-  const __mmask16 used = static_cast<__mmask16>((sl ? 0x7 : 0x3) * (sk == 2 ? 0x1111 : sk == 1 ? 0x0111 : 0x0011));
+  const __mmask16 used = static_cast<__mmask16>((sl ? 0x7 : 0x3) * (sk == 2   ? 0x1111
+                                                                    : sk == 1 ? 0x0111
+                                                                              : 0x0011));
   const __m512i end = _mm512_add_epi32(e, _mm512_mullo_epi32(stride_a, _mm512_set1_epi32(1 + sj)));
-  if (_mm512_mask_cmpgt_epi32_mask(used, end, _mm512_set1_epi32(static_cast<int32_t>(tb.count - 32)))) return false;
+  if (_mm512_mask_cmpgt_epi32_mask(used, end, _mm512_set1_epi32(static_cast<int32_t>(tb.count - 32))))
+    return false;
   _mm512_store_si512(p->e, e);
   _mm_store_si128(reinterpret_cast<__m128i*>(p->stride), stride);
   p->rel = rel;
@@ -468,7 +484,9 @@ template <class T>
 struct WindowAt {
   const typename T::V* w;
   int nl, nr;
-  DRRLAB_TGFAST_INLINE typename T::V operator()(int a, int b, int c) const { return w[(a * nl + b) * nr + c]; }
+  DRRLAB_TGFAST_INLINE typename T::V operator()(int a, int b, int c) const {
+    return w[(a * nl + b) * nr + c];
+  }
 };
 
 // Each lane's window for corner (dk, dl) and row r: W(dk + (k - k0), dl + (l - l0), r + (j - j0)),
@@ -506,61 +524,51 @@ struct Fetch16 {
     constexpr int NK = 2 + SK, NL = 2 + SL, NR = 2 + SJ;
     __m512i R[NK][NL][NR];  // the raw windows
     DRRLAB_TGFAST_UNROLL
-    for (int a = 0; a < NK; ++a)
+    for (int a = 0; a < NK; ++a) DRRLAB_TGFAST_UNROLL
+    for (int b = 0; b < NL; ++b) {
       DRRLAB_TGFAST_UNROLL
-      for (int b = 0; b < NL; ++b) {
-        DRRLAB_TGFAST_UNROLL
-        for (int r = 0; r < NR; ++r) R[a][b][r] = _mm512_loadu_si512(tb.v16 + p.at(a, b, r));
-        // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
-        const char* next = prefetch_address(tb.v16, p.at(a, b, NR));
-        _mm_prefetch(next, _MM_HINT_T0);
-        _mm_prefetch(next + 62, _MM_HINT_T0);
-      }
+      for (int r = 0; r < NR; ++r) R[a][b][r] = _mm512_loadu_si512(tb.v16 + p.at(a, b, r));
+      // The next pixel row reads about one C0 row further: fetch it now (a prefetch does not fault).
+      const char* next = prefetch_address(tb.v16, p.at(a, b, NR));
+      _mm_prefetch(next, _MM_HINT_T0);
+      _mm_prefetch(next + 62, _MM_HINT_T0);
+    }
     const __m512i second = _mm512_set1_epi16(32);
     if constexpr (SJ == 1) {
       const __m512i idx = _mm512_mask_add_epi16(p.perm, p.w[kJ1], p.perm, second);
       __m512i W[NK][NL][2];
       DRRLAB_TGFAST_UNROLL
-      for (int a = 0; a < NK; ++a)
-        DRRLAB_TGFAST_UNROLL
-        for (int b = 0; b < NL; ++b)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < 2; ++r) W[a][b][r] = _mm512_permutex2var_epi16(R[a][b][r], idx, R[a][b][r + 1]);
+      for (int a = 0; a < NK; ++a) DRRLAB_TGFAST_UNROLL
+      for (int b = 0; b < NL; ++b) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < 2; ++r) W[a][b][r] = _mm512_permutex2var_epi16(R[a][b][r], idx, R[a][b][r + 1]);
       const WindowAt<Words> at{&W[0][0][0], NL, 2};
       DRRLAB_TGFAST_UNROLL
-      for (int dk = 0; dk < 2; ++dk)
-        DRRLAB_TGFAST_UNROLL
-        for (int dl = 0; dl < 2; ++dl)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<0, SL, SK, Words>(p, at, dk, dl, r);
+      for (int dk = 0; dk < 2; ++dk) DRRLAB_TGFAST_UNROLL
+      for (int dl = 0; dl < 2; ++dl) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<0, SL, SK, Words>(p, at, dk, dl, r);
     } else if constexpr (SJ == 0 && SK == 1) {
       const __m512i idx = _mm512_mask_add_epi16(p.perm, p.w[kK1], p.perm, second);
       DRRLAB_TGFAST_UNROLL
-      for (int dk = 0; dk < 2; ++dk)
-        DRRLAB_TGFAST_UNROLL
-        for (int dl = 0; dl < 2; ++dl)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < 2; ++r) {
-            __m512i x = _mm512_permutex2var_epi16(R[dk][dl][r], idx, R[dk + 1][dl][r]);
-            if constexpr (SL)
-              x = Words::blend(x, p.w[kL1], _mm512_permutex2var_epi16(R[dk][dl + 1][r], idx, R[dk + 1][dl + 1][r]));
-            w[dk + 2 * dl][r] = x;
-          }
+      for (int dk = 0; dk < 2; ++dk) DRRLAB_TGFAST_UNROLL
+      for (int dl = 0; dl < 2; ++dl) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < 2; ++r) {
+        __m512i x = _mm512_permutex2var_epi16(R[dk][dl][r], idx, R[dk + 1][dl][r]);
+        if constexpr (SL)
+          x = Words::blend(x, p.w[kL1],
+                           _mm512_permutex2var_epi16(R[dk][dl + 1][r], idx, R[dk + 1][dl + 1][r]));
+        w[dk + 2 * dl][r] = x;
+      }
     } else {
       __m512i W[NK][NL][NR];
       DRRLAB_TGFAST_UNROLL
-      for (int a = 0; a < NK; ++a)
-        DRRLAB_TGFAST_UNROLL
-        for (int b = 0; b < NL; ++b)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, R[a][b][r]);
+      for (int a = 0; a < NK; ++a) DRRLAB_TGFAST_UNROLL
+      for (int b = 0; b < NL; ++b) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < NR; ++r) W[a][b][r] = _mm512_permutexvar_epi16(p.perm, R[a][b][r]);
       const WindowAt<Words> at{&W[0][0][0], NL, NR};
       DRRLAB_TGFAST_UNROLL
-      for (int dk = 0; dk < 2; ++dk)
-        DRRLAB_TGFAST_UNROLL
-        for (int dl = 0; dl < 2; ++dl)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<SJ, SL, SK, Words>(p, at, dk, dl, r);
+      for (int dk = 0; dk < 2; ++dk) DRRLAB_TGFAST_UNROLL
+      for (int dl = 0; dl < 2; ++dl) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < 2; ++r) w[dk + 2 * dl][r] = select_window<SJ, SL, SK, Words>(p, at, dk, dl, r);
     }
   }
 };
@@ -574,30 +582,27 @@ struct Fetch32 {
     const __m512i rel1 = _mm512_add_epi32(p.rel, _mm512_set1_epi32(1));
     __m512 W[2][NK][NL][NR];
     DRRLAB_TGFAST_UNROLL
-    for (int a = 0; a < NK; ++a)
+    for (int a = 0; a < NK; ++a) DRRLAB_TGFAST_UNROLL
+    for (int b = 0; b < NL; ++b) {
       DRRLAB_TGFAST_UNROLL
-      for (int b = 0; b < NL; ++b) {
-        DRRLAB_TGFAST_UNROLL
-        for (int r = 0; r < NR; ++r) {
-          const float* at = tb.v32 + p.at(a, b, r);
-          const __m512 x0 = _mm512_loadu_ps(at), x1 = _mm512_loadu_ps(at + 16);
-          W[0][a][b][r] = _mm512_permutex2var_ps(x0, p.rel, x1);
-          W[1][a][b][r] = _mm512_permutex2var_ps(x0, rel1, x1);
-        }
-        const char* next = prefetch_address(tb.v32, p.at(a, b, NR));
-        _mm_prefetch(next, _MM_HINT_T0);
-        _mm_prefetch(next + 64, _MM_HINT_T0);
-        _mm_prefetch(next + 124, _MM_HINT_T0);
+      for (int r = 0; r < NR; ++r) {
+        const float* at = tb.v32 + p.at(a, b, r);
+        const __m512 x0 = _mm512_loadu_ps(at), x1 = _mm512_loadu_ps(at + 16);
+        W[0][a][b][r] = _mm512_permutex2var_ps(x0, p.rel, x1);
+        W[1][a][b][r] = _mm512_permutex2var_ps(x0, rel1, x1);
       }
+      const char* next = prefetch_address(tb.v32, p.at(a, b, NR));
+      _mm_prefetch(next, _MM_HINT_T0);
+      _mm_prefetch(next + 64, _MM_HINT_T0);
+      _mm_prefetch(next + 124, _MM_HINT_T0);
+    }
     DRRLAB_TGFAST_UNROLL
     for (int h = 0; h < 2; ++h) {
       const WindowAt<Floats> at{&W[h][0][0][0], NL, NR};
       DRRLAB_TGFAST_UNROLL
-      for (int dk = 0; dk < 2; ++dk)
-        DRRLAB_TGFAST_UNROLL
-        for (int dl = 0; dl < 2; ++dl)
-          DRRLAB_TGFAST_UNROLL
-          for (int r = 0; r < 2; ++r) v[dk + 2 * dl][r][h] = select_window<SJ, SL, SK, Floats>(p, at, dk, dl, r);
+      for (int dk = 0; dk < 2; ++dk) DRRLAB_TGFAST_UNROLL
+      for (int dl = 0; dl < 2; ++dl) DRRLAB_TGFAST_UNROLL
+      for (int r = 0; r < 2; ++r) v[dk + 2 * dl][r][h] = select_window<SJ, SL, SK, Floats>(p, at, dk, dl, r);
     }
   }
 };
@@ -606,24 +611,42 @@ struct Fetch32 {
 template <class F, class Out>
 DRRLAB_TGFAST_INLINE void fetch_block(const Table& tb, const BlockPlan& p, Out out) {
   switch (p.shape) {
-    case 0: return F::template run<0, 0, 0>(tb, p, out);
-    case 1: return F::template run<1, 0, 0>(tb, p, out);
-    case 2: return F::template run<2, 0, 0>(tb, p, out);
-    case 3: return F::template run<0, 1, 0>(tb, p, out);
-    case 4: return F::template run<1, 1, 0>(tb, p, out);
-    case 5: return F::template run<2, 1, 0>(tb, p, out);
-    case 6: return F::template run<0, 0, 1>(tb, p, out);
-    case 7: return F::template run<1, 0, 1>(tb, p, out);
-    case 8: return F::template run<2, 0, 1>(tb, p, out);
-    case 9: return F::template run<0, 1, 1>(tb, p, out);
-    case 10: return F::template run<1, 1, 1>(tb, p, out);
-    case 11: return F::template run<2, 1, 1>(tb, p, out);
-    case 12: return F::template run<0, 0, 2>(tb, p, out);
-    case 13: return F::template run<1, 0, 2>(tb, p, out);
-    case 14: return F::template run<2, 0, 2>(tb, p, out);
-    case 15: return F::template run<0, 1, 2>(tb, p, out);
-    case 16: return F::template run<1, 1, 2>(tb, p, out);
-    default: return F::template run<2, 1, 2>(tb, p, out);
+    case 0:
+      return F::template run<0, 0, 0>(tb, p, out);
+    case 1:
+      return F::template run<1, 0, 0>(tb, p, out);
+    case 2:
+      return F::template run<2, 0, 0>(tb, p, out);
+    case 3:
+      return F::template run<0, 1, 0>(tb, p, out);
+    case 4:
+      return F::template run<1, 1, 0>(tb, p, out);
+    case 5:
+      return F::template run<2, 1, 0>(tb, p, out);
+    case 6:
+      return F::template run<0, 0, 1>(tb, p, out);
+    case 7:
+      return F::template run<1, 0, 1>(tb, p, out);
+    case 8:
+      return F::template run<2, 0, 1>(tb, p, out);
+    case 9:
+      return F::template run<0, 1, 1>(tb, p, out);
+    case 10:
+      return F::template run<1, 1, 1>(tb, p, out);
+    case 11:
+      return F::template run<2, 1, 1>(tb, p, out);
+    case 12:
+      return F::template run<0, 0, 2>(tb, p, out);
+    case 13:
+      return F::template run<1, 0, 2>(tb, p, out);
+    case 14:
+      return F::template run<2, 0, 2>(tb, p, out);
+    case 15:
+      return F::template run<0, 1, 2>(tb, p, out);
+    case 16:
+      return F::template run<1, 1, 2>(tb, p, out);
+    default:
+      return F::template run<2, 1, 2>(tb, p, out);
   }
 }
 
@@ -643,22 +666,26 @@ DRRLAB_TGFAST_INLINE void c0_lerp16(const Table& tb, const __m512i (*w)[2], __m5
 }
 
 DRRLAB_TGFAST_INLINE void store_row(double* dst, int c, __mmask16 lanes, __m512 v) {
-  _mm512_mask_storeu_pd(dst + c, static_cast<__mmask8>(lanes & 0xFF), _mm512_cvtps_pd(_mm512_castps512_ps256(v)));
+  _mm512_mask_storeu_pd(dst + c, static_cast<__mmask8>(lanes & 0xFF),
+                        _mm512_cvtps_pd(_mm512_castps512_ps256(v)));
   _mm512_mask_storeu_pd(dst + c + 8, static_cast<__mmask8>(lanes >> 8),
                         _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1))));
 }
 
 // Lanes with no lookup: U = 0, valid = 1 where `valid` (misses), else 0 (the caller rewrites lanes it
 // was handed back).
-DRRLAB_TGFAST_INLINE void store_empty(double* U_row, double* valid_row, int c, __mmask16 lanes, __mmask16 valid) {
+DRRLAB_TGFAST_INLINE void store_empty(double* U_row, double* valid_row, int c, __mmask16 lanes,
+                                      __mmask16 valid) {
   const __m512d zero = _mm512_setzero_pd(), one = _mm512_set1_pd(1.0);
   if (U_row) {
     _mm512_mask_storeu_pd(U_row + c, static_cast<__mmask8>(lanes & 0xFF), zero);
     _mm512_mask_storeu_pd(U_row + c + 8, static_cast<__mmask8>(lanes >> 8), zero);
   }
   const __mmask16 v = lanes & valid;
-  _mm512_mask_storeu_pd(valid_row + c, static_cast<__mmask8>(lanes & 0xFF), _mm512_maskz_mov_pd(static_cast<__mmask8>(v & 0xFF), one));
-  _mm512_mask_storeu_pd(valid_row + c + 8, static_cast<__mmask8>(lanes >> 8), _mm512_maskz_mov_pd(static_cast<__mmask8>(v >> 8), one));
+  _mm512_mask_storeu_pd(valid_row + c, static_cast<__mmask8>(lanes & 0xFF),
+                        _mm512_maskz_mov_pd(static_cast<__mmask8>(v & 0xFF), one));
+  _mm512_mask_storeu_pd(valid_row + c + 8, static_cast<__mmask8>(lanes >> 8),
+                        _mm512_maskz_mov_pd(static_cast<__mmask8>(v >> 8), one));
 }
 
 constexpr int kMaxBlocks = 16;
@@ -666,8 +693,9 @@ constexpr int kMaxBlocks = 16;
 // Passes 2 and 3 of a chunk of nb blocks from column c_chunk (render_row). A function of its own: the
 // fetch then has the whole register file (inlined into the row loop, whose pass-1 constants stay live,
 // it spilled its windows to the stack).
-__attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& tb, const Front* fb, int nb, double* U_row,
-                                                               double* valid_row, PathCounts* counts) {
+__attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& tb, const Front* fb, int nb,
+                                                                  double* U_row, double* valid_row,
+                                                                  PathCounts* counts) {
   const bool is16 = tb.type != 0;
   const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
   const int32_t *colA = tb.colA, *colN = tb.colN, *colM = tb.colM, *colP = tb.colP, *rowA = tb.rowA,
@@ -697,7 +725,8 @@ __attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& t
       } else {
         __m512 v[4][2][2];
         fetch_block<Fetch32>(tb, plan[q], v);
-        for (int b = 0; b < 4; ++b) g[b] = lerp(B, lerp(A, v[b][0][0], v[b][0][1]), lerp(A, v[b][1][0], v[b][1][1]));
+        for (int b = 0; b < 4; ++b)
+          g[b] = lerp(B, lerp(A, v[b][0][0], v[b][0][1]), lerp(A, v[b][1][0], v[b][1][1]));
       }
       U = _mm512_maskz_mov_ps(ok, lerp(D, lerp(C, g[0], g[1]), lerp(C, g[2], g[3])));
     } else if (m) {
@@ -736,7 +765,8 @@ __attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& t
         } else {
           const __m512i one_i = _mm512_set1_epi32(1);
           for (int b = 0; b < 4; ++b) {
-            const __m512i idx = _mm512_add_epi32(rb[b], i), idx1 = _mm512_add_epi32(idx, cN[b & 1]);  // rows j, j + 1
+            const __m512i idx = _mm512_add_epi32(rb[b], i),
+                          idx1 = _mm512_add_epi32(idx, cN[b & 1]);  // rows j, j + 1
             const __m512 v00 = _mm512_mask_i32gather_ps(zero, ok, idx, tb.v32, 4);
             const __m512 v10 = _mm512_mask_i32gather_ps(zero, ok, _mm512_add_epi32(idx, one_i), tb.v32, 4);
             const __m512 v01 = _mm512_mask_i32gather_ps(zero, ok, idx1, tb.v32, 4);
@@ -754,8 +784,8 @@ __attribute__((noinline)) DRRLAB_TGFAST_TARGET void finish_blocks(const Table& t
 
 }  // namespace
 
-DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end, double* U_row,
-                                    double* valid_row, int* fallback, PathCounts* counts) {
+DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, int c_begin, int c_end,
+                                    double* U_row, double* valid_row, int* fallback, PathCounts* counts) {
   // Everything the loop reads, in locals (the compiler cannot keep fields of tb and fr in registers
   // across the stores to the rows and to `fallback`).
   __m512 vDu[3], vDr[3], vXu[3], vXr[3], vlo[3], vhi[3];
@@ -771,8 +801,10 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
   }
   const __m512 Ks = _mm512_set1_ps(fr.Ks), Ka = _mm512_set1_ps(fr.Ka), Cs = _mm512_set1_ps(fr.Cs),
                Ct = _mm512_set1_ps(fr.Ct), Ck = _mm512_set1_ps(fr.Ck), Cl = _mm512_set1_ps(fr.Cl);
-  const __m512 ns1 = _mm512_set1_ps(static_cast<float>(tb.ns - 1)), nt1 = _mm512_set1_ps(static_cast<float>(tb.nt - 1)),
-               nK1 = _mm512_set1_ps(static_cast<float>(tb.nK - 1)), nL1 = _mm512_set1_ps(static_cast<float>(tb.nL - 1));
+  const __m512 ns1 = _mm512_set1_ps(static_cast<float>(tb.ns - 1)),
+               nt1 = _mm512_set1_ps(static_cast<float>(tb.nt - 1)),
+               nK1 = _mm512_set1_ps(static_cast<float>(tb.nK - 1)),
+               nL1 = _mm512_set1_ps(static_cast<float>(tb.nL - 1));
   const __m512 iota = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.0f);
   // Margin of the support-box decisions, in t (the segment source -> pixel is t in [0, 1]): 2e-5 (0.03 mm
@@ -844,9 +876,11 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
         miss = _mm512_cmp_ps_mask(t_out, _mm512_sub_ps(t_in, ve), _CMP_LT_OQ) |
                _mm512_cmp_ps_mask(t_out, vme, _CMP_LT_OQ) | _mm512_cmp_ps_mask(t_in, v1pe, _CMP_GT_OQ);
         const __mmask16 chord = _mm512_cmp_ps_mask(t_out, _mm512_add_ps(t_in, ve), _CMP_GT_OQ);
-        const __mmask16 in_lo = _mm512_cmp_ps_mask(t_in, ve, _CMP_GT_OQ), out_hi = _mm512_cmp_ps_mask(t_out, v1me, _CMP_LT_OQ);
+        const __mmask16 in_lo = _mm512_cmp_ps_mask(t_in, ve, _CMP_GT_OQ),
+                        out_hi = _mm512_cmp_ps_mask(t_out, v1me, _CMP_LT_OQ);
         thr = chord & in_lo & out_hi;
-        part = chord & _mm512_cmp_ps_mask(t_out, ve, _CMP_GT_OQ) & _mm512_cmp_ps_mask(t_in, v1me, _CMP_LT_OQ) &
+        part = chord & _mm512_cmp_ps_mask(t_out, ve, _CMP_GT_OQ) &
+               _mm512_cmp_ps_mask(t_in, v1me, _CMP_LT_OQ) &
                (_mm512_cmp_ps_mask(t_in, vme, _CMP_LT_OQ) | _mm512_cmp_ps_mask(t_out, v1pe, _CMP_GT_OQ));
       }
       const __mmask16 par_ok = _mm512_cmp_ps_mask(dz2, _mm512_mul_ps(par_hi, n2), _CMP_GE_OQ);
@@ -867,10 +901,14 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       const __m512 fs = _mm512_fmadd_ps(Ks, rx, Cs), ft = _mm512_fmadd_ps(Ks, ry, Ct);
       const __m512 fk = _mm512_fmadd_ps(Ka, rx, Ck), fl = _mm512_fmadd_ps(Ka, ry, Cl);
       // 0 <= f < count - 1 for the four (ordered compares: NaN fails), as a tree.
-      const __mmask16 g_s = _mm512_cmp_ps_mask(fs, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fs, ns1, _CMP_LT_OQ);
-      const __mmask16 g_t = _mm512_cmp_ps_mask(ft, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(ft, nt1, _CMP_LT_OQ);
-      const __mmask16 g_k = _mm512_cmp_ps_mask(fk, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fk, nK1, _CMP_LT_OQ);
-      const __mmask16 g_l = _mm512_cmp_ps_mask(fl, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fl, nL1, _CMP_LT_OQ);
+      const __mmask16 g_s =
+          _mm512_cmp_ps_mask(fs, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fs, ns1, _CMP_LT_OQ);
+      const __mmask16 g_t =
+          _mm512_cmp_ps_mask(ft, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(ft, nt1, _CMP_LT_OQ);
+      const __mmask16 g_k =
+          _mm512_cmp_ps_mask(fk, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fk, nK1, _CMP_LT_OQ);
+      const __mmask16 g_l =
+          _mm512_cmp_ps_mask(fl, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(fl, nL1, _CMP_LT_OQ);
       const __mmask16 m = look & (g_s & g_t) & (g_k & g_l);  // lanes to look up
       if (!m) {
         store_empty(U_row, valid_row, c, lanes, miss_ok);
@@ -880,7 +918,8 @@ DRRLAB_TGFAST_TARGET int render_row(const Table& tb, const Frame& fr, int row, i
       F.c = c, F.lanes = lanes, F.m = m, F.miss_ok = miss_ok;
       const __m512i i = _mm512_cvttps_epi32(fs), j = _mm512_cvttps_epi32(ft);
       const __m512i k = _mm512_cvttps_epi32(fk), l = _mm512_cvttps_epi32(fl);
-      _mm512_store_si512(F.i, i), _mm512_store_si512(F.j, j), _mm512_store_si512(F.k, k), _mm512_store_si512(F.l, l);
+      _mm512_store_si512(F.i, i), _mm512_store_si512(F.j, j), _mm512_store_si512(F.k, k),
+          _mm512_store_si512(F.l, l);
       F.A = _mm512_sub_ps(fs, _mm512_cvtepi32_ps(i)), F.B = _mm512_sub_ps(ft, _mm512_cvtepi32_ps(j));
       F.C = _mm512_sub_ps(fk, _mm512_cvtepi32_ps(k)), F.D = _mm512_sub_ps(fl, _mm512_cvtepi32_ps(l));
     }

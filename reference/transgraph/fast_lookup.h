@@ -82,7 +82,7 @@ struct Frame {
   float Du[3];
   double X0[3], Xv[3];  // x3 - xs in the support box's index frame
   float Xu[3];
-  float box_lo[3], box_hi[3];  // -1 - xs, n - xs per axis
+  float box_lo[3], box_hi[3];    // -1 - xs, n - xs per axis
   float Cs, Ct, Ks, Ka, Ck, Cl;  // fs = Cs + Ks rx, ft = Ct + Ks ry, fk = Ck + Ka rx, fl = Cl + Ka ry
   double parallel_limit;         // the float64 code's |dz| / |d| below which a line is not representable
   // Silhouettes of the support box seen from the source, in continuous pixel coordinates (pixel centres
@@ -108,8 +108,8 @@ struct Frame {
 // X0 = x3(0, 0) - xs and the column and row steps Xu, Xv of x3 in the support box's index frame, and the
 // detector's size. No silhouette (n = 0) when a corner is not in front of the source (the source inside or
 // beside the box along the detector plane), or the system is singular.
-void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3], const double Xu[3],
-                    const double Xv[3], int cols, int rows);
+void set_silhouette(Frame& fr, const double box_lo[3], const double box_hi[3], const double X0[3],
+                    const double Xu[3], const double Xv[3], int cols, int rows);
 // The columns of `row` inside silhouette s: [*lo, *hi] (empty: lo > hi; render_row widens the outer span
 // by one column and narrows the inner one by one).
 void row_span(const Frame::Silhouette& s, int row, double* lo, double* hi);

@@ -6,11 +6,14 @@ add_executable(drrlab
   cmd_compare.cpp
   cmd_golden.cpp
   cmd_transgraph.cpp
+  bench/bench_transgraph_report.cpp
+  bench/bench_util.cpp
   bench/cmd_bench.cpp
   bench/cmd_bench_smooth.cpp
   bench/cmd_bench_transgraph.cpp
+  bench/plastimatch.cpp
   bench/plot.cpp
 )
 target_link_libraries(drrlab PRIVATE drrlab::reference drrlab::core drrlab::gl drrlab::calib
-                                     CLI11::CLI11 drrlab::warnings ${OpenCV_LIBS})
+                                     CLI11::CLI11 drrlab::warnings opencv_core opencv_imgproc)
 target_include_directories(drrlab PRIVATE ${OpenCV_INCLUDE_DIRS})

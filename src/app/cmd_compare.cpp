@@ -9,7 +9,8 @@
 namespace drrlab::cli {
 
 void add_compare_command(CLI::App& app, Common& common) {
-  auto* cmd = app.add_subcommand("compare", "Compare two EXR files channel by channel (the second is the reference)");
+  auto* cmd =
+      app.add_subcommand("compare", "Compare two EXR files channel by channel (the second is the reference)");
   struct Args {
     std::string a, b, diff_exr, diff_png;
     std::string png_channel = "U";
@@ -45,13 +46,14 @@ void add_compare_command(CLI::App& app, Common& common) {
                 "max_rel", "rms_rel", "max_relpx", "rms_relpx", "nonfinite");
     bool over = false;
     for (const auto& d : diffs) {
-      std::printf("%-10s %-10s %12.4e %12.4e %12.4e %12.4e %12.4e %12.4e %9lld\n", d.part.c_str(), d.channel.c_str(),
-                  d.max_abs, d.rms_abs, d.max_rel, d.rms_rel, d.max_rel_pixel, d.rms_rel_pixel,
-                  static_cast<long long>(d.nonfinite));
+      std::printf("%-10s %-10s %12.4e %12.4e %12.4e %12.4e %12.4e %12.4e %9lld\n", d.part.c_str(),
+                  d.channel.c_str(), d.max_abs, d.rms_abs, d.max_rel, d.rms_rel, d.max_rel_pixel,
+                  d.rms_rel_pixel, static_cast<long long>(d.nonfinite));
       if (args->tolerance >= 0 && !(d.max_rel <= args->tolerance && d.nonfinite == 0)) over = true;
     }
-    std::printf("(relative: max_rel/rms_rel to max |reference| of the channel; *_relpx per pixel |a-b|/|b| where "
-                "|b| > 1e-6 max |b|)\n");
+    std::printf(
+        "(relative: max_rel/rms_rel to max |reference| of the channel; *_relpx per pixel |a-b|/|b| where "
+        "|b| > 1e-6 max |b|)\n");
     if (!args->diff_exr.empty()) {
       std::vector<ExrPart> parts;
       for (const auto& pa : a) {
@@ -78,7 +80,8 @@ void add_compare_command(CLI::App& app, Common& common) {
       std::vector<double> d(va.size());
       for (size_t n = 0; n < d.size(); ++n) d[n] = std::abs(va[n] - vb[n]);
       write_png_preview(args->diff_png, d, a.front().image.width, a.front().image.height);
-      std::printf("wrote %s (|A - B| of %s, black 0 to white max)\n", args->diff_png.c_str(), args->png_channel.c_str());
+      std::printf("wrote %s (|A - B| of %s, black 0 to white max)\n", args->diff_png.c_str(),
+                  args->png_channel.c_str());
     }
     if (over) {
       std::fprintf(stderr, "drrlab: compare: max relative error above tolerance %g\n", args->tolerance);

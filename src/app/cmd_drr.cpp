@@ -2,10 +2,10 @@
 #include <cstdio>
 #include <iostream>
 
-#include "pipeline/pipeline.h"
 #include "app/commands.h"
 #include "core/error.h"
 #include "core/scene.h"
+#include "pipeline/pipeline.h"
 
 namespace drrlab::cli {
 
@@ -33,7 +33,8 @@ void add_drr_command(CLI::App& app, Common& common) {
     for (const auto& p : r.written) std::printf("wrote %s\n", p.string().c_str());
     std::printf("method %s: %lld rays in %.4f s (%.3g rays/s)", scene.render.method.c_str(),
                 static_cast<long long>(r.rays), r.render_seconds, r.rays / std::max(r.render_seconds, 1e-12));
-    if (r.voxel_steps > 0) std::printf(", %.3g voxel steps/s", r.voxel_steps / std::max(r.render_seconds, 1e-12));
+    if (r.voxel_steps > 0)
+      std::printf(", %.3g voxel steps/s", r.voxel_steps / std::max(r.render_seconds, 1e-12));
     std::printf("; prepare %.3f s\n", r.prepare_seconds);
   });
 }

@@ -1,20 +1,23 @@
 // drrlab golden check|regenerate: the golden files of golden/manifest.json.
 #include <cstdio>
 
-#include "pipeline/golden.h"
 #include "app/commands.h"
 #include "core/error.h"
+#include "pipeline/golden.h"
 
 namespace drrlab::cli {
 
 void add_golden_command(CLI::App& app, Common& common) {
-  auto* cmd = app.add_subcommand("golden", "Check or regenerate the golden DRRs listed in golden/manifest.json");
+  auto* cmd =
+      app.add_subcommand("golden", "Check or regenerate the golden DRRs listed in golden/manifest.json");
   cmd->require_subcommand(1);
   auto manifest = std::make_shared<std::string>("golden/manifest.json");
   auto* check = cmd->add_subcommand("check", "Render every golden scene and compare it with its golden EXR");
   auto* regen = cmd->add_subcommand(
-      "regenerate", "Re-render every golden EXR and rewrite the manifest's checksums (the only way they change)");
-  for (auto* c : {check, regen}) c->add_option("--manifest", *manifest, "manifest path (default golden/manifest.json)");
+      "regenerate",
+      "Re-render every golden EXR and rewrite the manifest's checksums (the only way they change)");
+  for (auto* c : {check, regen})
+    c->add_option("--manifest", *manifest, "manifest path (default golden/manifest.json)");
   auto scratch = std::make_shared<std::string>("out/golden_check");
   check->add_option("--scratch", *scratch, "folder for rendered and difference images of failing cases");
   check->callback([&common, manifest, scratch] {

@@ -4,11 +4,11 @@
 #include <cstdio>
 #include <fstream>
 
-#include "reference/transgraph/transgraph.h"
 #include "app/commands.h"
 #include "core/error.h"
 #include "core/image.h"
 #include "core/volume.h"
+#include "reference/transgraph/transgraph.h"
 
 namespace drrlab::cli {
 
@@ -46,11 +46,12 @@ void print_exr(const std::string& path) {
         }
         lo = std::min(lo, x), hi = std::max(hi, x), sum += x;
       }
-      std::printf("  %-10s min %.9g  max %.9g  mean %.9g  non-finite %lld\n", p.image.names[c].c_str(), lo, hi,
-                  sum / std::max<size_t>(1, v.size() - nonfinite), static_cast<long long>(nonfinite));
+      std::printf("  %-10s min %.9g  max %.9g  mean %.9g  non-finite %lld\n", p.image.names[c].c_str(), lo,
+                  hi, sum / std::max<size_t>(1, v.size() - nonfinite), static_cast<long long>(nonfinite));
     }
     for (const auto& [k, v] : p.attributes) {
-      std::string shown = v.size() > 200 ? v.substr(0, 200) + "... (" + std::to_string(v.size()) + " chars)" : v;
+      std::string shown =
+          v.size() > 200 ? v.substr(0, 200) + "... (" + std::to_string(v.size()) + " chars)" : v;
       std::printf("  %s = %s\n", k.c_str(), shown.c_str());
     }
   }
@@ -63,13 +64,14 @@ void print_volume(const std::string& path) {
   const auto ext = v.extent_mm();
   const auto c = v.center_ct_mm();
   std::printf("%s: %s volume, stored %s\n", path.c_str(), v.format.c_str(), v.stored_type.c_str());
-  std::printf("  voxels     %lld x %lld x %lld\n", static_cast<long long>(v.dims[0]), static_cast<long long>(v.dims[1]),
-              static_cast<long long>(v.dims[2]));
+  std::printf("  voxels     %lld x %lld x %lld\n", static_cast<long long>(v.dims[0]),
+              static_cast<long long>(v.dims[1]), static_cast<long long>(v.dims[2]));
   std::printf("  spacing    %.9g %.9g %.9g mm\n", v.spacing_mm.x(), v.spacing_mm.y(), v.spacing_mm.z());
-  std::printf("  origin     %.9g %.9g %.9g mm (LPS, centre of voxel 0,0,0)\n", v.origin_mm.x(), v.origin_mm.y(),
-              v.origin_mm.z());
+  std::printf("  origin     %.9g %.9g %.9g mm (LPS, centre of voxel 0,0,0)\n", v.origin_mm.x(),
+              v.origin_mm.y(), v.origin_mm.z());
   for (int a = 0; a < 3; ++a)
-    std::printf("  axis %c     %.9g %.9g %.9g\n", "ijk"[a], v.direction(0, a), v.direction(1, a), v.direction(2, a));
+    std::printf("  axis %c     %.9g %.9g %.9g\n", "ijk"[a], v.direction(0, a), v.direction(1, a),
+                v.direction(2, a));
   std::printf("  extent     %.9g x %.9g x %.9g mm (face to face)\n", ext.x(), ext.y(), ext.z());
   std::printf("  centre     %.9g %.9g %.9g mm (LPS)\n", c.x(), c.y(), c.z());
   std::printf("  values     %.9g .. %.9g\n", lo, hi);
@@ -78,7 +80,8 @@ void print_volume(const std::string& path) {
 }  // namespace
 
 void add_info_command(CLI::App& app, Common& common) {
-  auto* cmd = app.add_subcommand("info", "Print what a volume (.nii, .nii.gz, .mha, .mhd, .nrrd), EXR or Transgraph file holds");
+  auto* cmd = app.add_subcommand(
+      "info", "Print what a volume (.nii, .nii.gz, .mha, .mhd, .nrrd), EXR or Transgraph file holds");
   auto file = std::make_shared<std::string>();
   cmd->add_option("file", *file, "the file")->required();
   cmd->callback([&common, file] {

@@ -6,15 +6,16 @@
 #include <filesystem>
 #include <vector>
 
-#include "pipeline/pipeline.h"
-#include "reference/transgraph/transgraph.h"
 #include "app/commands.h"
 #include "core/error.h"
+#include "pipeline/pipeline.h"
+#include "reference/transgraph/transgraph.h"
 
 namespace drrlab::cli {
 
 void add_transgraph_command(CLI::App& app, Common& common) {
-  auto* cmd = app.add_subcommand("transgraph", "Build or describe Transgraph files (precomputed line integrals)");
+  auto* cmd =
+      app.add_subcommand("transgraph", "Build or describe Transgraph files (precomputed line integrals)");
   cmd->require_subcommand(1);
   struct Args {
     std::string scene, out, file, shard;
@@ -23,7 +24,8 @@ void add_transgraph_command(CLI::App& app, Common& common) {
     bool force = false, verify = false;
   };
   auto args = std::make_shared<Args>();
-  auto* build = cmd->add_subcommand("build", "Build one Transgraph per imager from the scene's \"transgraph\" section");
+  auto* build =
+      cmd->add_subcommand("build", "Build one Transgraph per imager from the scene's \"transgraph\" section");
   build->add_option("SCENE", args->scene, "scene.json")->required();
   build->add_option("--out", args->out, "output Transgraph file")->required();
   build->add_option("--max-memory-gib", args->max_memory_gib, "refuse to build past this size (default 4)");

@@ -3,11 +3,12 @@
 #include <cstdio>
 #include <memory>
 
-#include "drrlab/version.h"
 #include "app/commands.h"
-#include "reference/methods.h"
 #include "core/error.h"
 #include "core/progress.h"
+#include "drrlab/version.h"
+#include "reference/methods.h"
+#include "reference/transgraph/methods.h"
 
 namespace drrlab::cli {
 std::unique_ptr<tbb::global_control> apply_common(const Common& common) {
@@ -23,12 +24,15 @@ int main(int argc, char** argv) {
   // disk, instead of SIGXFSZ killing the process with a core dump and a temporary left behind.
   std::signal(SIGXFSZ, SIG_IGN);
   drrlab::register_reference_methods();  // the render methods (core/renderer_registry.h)
-  CLI::App app{"drrlab: golden digitally reconstructed radiographs (DRRs) from CT, and tools to check fast "
-               "renderers against them"};
+  drrlab::register_transgraph_methods();
+  CLI::App app{
+      "drrlab: golden digitally reconstructed radiographs (DRRs) from CT, and tools to check fast "
+      "renderers against them"};
   app.set_version_flag("--version", std::string("drrlab ") + drrlab::kVersion);
   app.require_subcommand(1);
   drrlab::cli::Common common;
-  app.add_option("--threads", common.threads, "worker threads (default: all cores)")->check(CLI::Range(0, 4096));
+  app.add_option("--threads", common.threads, "worker threads (default: all cores)")
+      ->check(CLI::Range(0, 4096));
   app.add_flag("--quiet,-q", common.quiet, "no progress bar");
   drrlab::cli::add_drr_command(app, common);
   drrlab::cli::add_info_command(app, common);
@@ -38,7 +42,8 @@ int main(int argc, char** argv) {
   drrlab::cli::add_transgraph_command(app, common);
   // Global options are also accepted after the subcommand (drrlab drr s.json --threads 2).
   for (auto* sub : app.get_subcommands({})) {
-    sub->add_option("--threads", common.threads, "worker threads (default: all cores)")->check(CLI::Range(0, 4096));
+    sub->add_option("--threads", common.threads, "worker threads (default: all cores)")
+        ->check(CLI::Range(0, 4096));
     sub->add_flag("--quiet,-q", common.quiet, "no progress bar");
   }
   try {

@@ -54,8 +54,9 @@ AtomicFile::AtomicFile(const fs::path& target, std::string what) : target_(targe
   check_output_folder(target_);
   temp_ = temp_sibling(target_);
   fd_ = ::open(temp_.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0666);
-  if (fd_ < 0) fail(target_.string(), "cannot write the " + what_ + ": cannot create a file in its folder: " +
-                                          errno_text(errno));
+  if (fd_ < 0)
+    fail(target_.string(),
+         "cannot write the " + what_ + ": cannot create a file in its folder: " + errno_text(errno));
   buffer_.resize(kBufferBytes);
 }
 

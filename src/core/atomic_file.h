@@ -62,7 +62,8 @@ class AtomicFile {
 };
 
 // Writes `bytes` as the whole file `target` (text files, CSV, encoded images).
-void write_file_atomically(const std::filesystem::path& target, std::string_view bytes, const std::string& what);
+void write_file_atomically(const std::filesystem::path& target, std::string_view bytes,
+                           const std::string& what);
 
 // Fails naming `target` unless its folder exists (checked before any work is done).
 void check_output_folder(const std::filesystem::path& target);

@@ -20,9 +20,9 @@ class Error : public std::runtime_error {
 
 }  // namespace drrlab
 
-#define DRRLAB_CHECK(cond, msg)                                                       \
-  do {                                                                                \
-    if (!(cond))                                                                      \
-      ::drrlab::fail(std::string(__FILE__) + ":" + std::to_string(__LINE__),         \
-                     std::string("internal check failed: " #cond ": ") + (msg));      \
+#define DRRLAB_CHECK(cond, msg)                                                  \
+  do {                                                                           \
+    if (!(cond))                                                                 \
+      ::drrlab::fail(std::string(__FILE__) + ":" + std::to_string(__LINE__),     \
+                     std::string("internal check failed: " #cond ": ") + (msg)); \
   } while (0)

@@ -24,10 +24,9 @@
 #include <tuple>
 #include <utility>
 
-
 #include "core/atomic_file.h"
 #include "core/error.h"
-#include "core/opencv.h"
+#include "core/png.h"
 
 namespace drrlab {
 
@@ -37,7 +36,7 @@ namespace {
 
 std::string quote(const std::string& s) { return "\"" + s + "\""; }
 
-// OpenEXR and OpenCV messages sometimes span lines; drrlab errors are one line.
+// OpenEXR messages sometimes span lines; drrlab errors are one line.
 std::string one_line(std::string s) {
   for (char& c : s)
     if (c == '\n' || c == '\r') c = ' ';
@@ -111,7 +110,7 @@ void write_encoded(const fs::path& path, const char* what, Encode&& encode) {
     bytes = encode();
   } catch (const Error&) {
     throw;
-  } catch (const std::exception& e) {  // Iex::BaseExc and cv::Exception derive from it
+  } catch (const std::exception& e) {  // Iex::BaseExc derives from it
     fail(path.string(), std::string("cannot write ") + what + ": " + one_line(e.what()));
   }
   write_file_atomically(path, bytes, what);
@@ -210,21 +209,21 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts) {
   write_encoded(path, "EXR", [&] {
     MemoryOStream stream(context);
     {
-    Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
-    for (size_t p = 0; p < parts.size(); ++p) {
-      const Image& image = parts[p].image;
-      // Converted one part at a time so peak memory stays near one part's float copy.
-      std::vector<std::vector<float>> data(image.channels.size());
-      Imf::FrameBuffer frame;
-      for (size_t c = 0; c < image.channels.size(); ++c) {
-        data[c].assign(image.channels[c].begin(), image.channels[c].end());
-        frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(data[c].data()),
-                                                sizeof(float), sizeof(float) * image.width));
+      Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
+      for (size_t p = 0; p < parts.size(); ++p) {
+        const Image& image = parts[p].image;
+        // Converted one part at a time so peak memory stays near one part's float copy.
+        std::vector<std::vector<float>> data(image.channels.size());
+        Imf::FrameBuffer frame;
+        for (size_t c = 0; c < image.channels.size(); ++c) {
+          data[c].assign(image.channels[c].begin(), image.channels[c].end());
+          frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(data[c].data()),
+                                                  sizeof(float), sizeof(float) * image.width));
+        }
+        Imf::OutputPart out(file, static_cast<int>(p));
+        out.setFrameBuffer(frame);
+        out.writePixels(image.height);
       }
-      Imf::OutputPart out(file, static_cast<int>(p));
-      out.setFrameBuffer(frame);
-      out.writePixels(image.height);
-    }
     }  // the file object writes its offset tables when it goes
     return stream.bytes();
   });
@@ -351,12 +350,16 @@ void write_png_preview(const fs::path& path, const std::vector<double>& values, 
     }
   }
 
-  cv::Mat image(height, width, CV_8UC1);
+  Png8 image;
+  image.width = width;
+  image.height = height;
+  image.channels = 1;
+  image.pixels.resize(count);
   // Halves keep (v - lo) and (hi - lo) finite for any finite inputs, so no inf/inf NaN
   // (and no FE_INVALID under the tests' floating-point traps).
   const double half_lo = 0.5 * lo, half_range = 0.5 * hi - 0.5 * lo;
   for (int y = 0; y < height; ++y) {
-    auto* row = image.ptr<uint8_t>(y);
+    uint8_t* row = image.pixels.data() + static_cast<size_t>(y) * width;
     for (int x = 0; x < width; ++x) {
       const double v = values[static_cast<size_t>(y) * width + x];
       uint8_t g = 0;  // NaN and a degenerate window map to black
@@ -372,11 +375,7 @@ void write_png_preview(const fs::path& path, const std::vector<double>& values, 
     }
   }
 
-  write_encoded(path, "PNG", [&] {
-    std::vector<uchar> png;
-    if (!cv::imencode(".png", image, png)) fail(context, "cannot write PNG: OpenCV could not encode it");
-    return std::string(png.begin(), png.end());
-  });
+  write_encoded(path, "PNG", [&] { return encode_png(image, context); });
 }
 
 // ---------------------------------------------------------------------------------------

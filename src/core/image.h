@@ -56,11 +56,11 @@ struct ChannelDifference {
   double max_abs = 0, rms_abs = 0;
   double max_rel = 0, rms_rel = 0;  // relative to max |reference| of the channel
   double ref_max_abs = 0;
-  int64_t nonfinite = 0;            // pixels where either value is NaN/inf
+  int64_t nonfinite = 0;  // pixels where either value is NaN/inf
   // Per-pixel relative error |a - b| / |b| (b = reference), over the compared pixels
   // where |b| > 1e-6 * ref_max_abs: near-zero reference pixels would divide by ~0.
   double max_rel_pixel = 0, rms_rel_pixel = 0;
-  int64_t pixels_compared = 0;      // pixels where both values are finite
+  int64_t pixels_compared = 0;  // pixels where both values are finite
   // Every statistic (ref_max_abs included) is over the pixels_compared pixels; max_rel and
   // rms_rel are +inf when the reference is all zero but the images differ.
 };

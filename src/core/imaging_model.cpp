@@ -44,7 +44,7 @@ Mat3 rotation_euler_deg(double rx_deg, double ry_deg, double rz_deg) {
   sincos_deg(rx_deg, sx, cx);
   sincos_deg(ry_deg, sy, cy);
   sincos_deg(rz_deg, sz, cz);
-  Mat3 R;  // eq. 2.6
+  Mat3 R;                                                        // eq. 2.6
   R << cy * cz, sx * sy * cz - cx * sz, cx * sy * cz + sx * sz,  //
       cy * sz, sx * sy * sz + cx * cz, cx * sy * sz - sx * cz,   //
       -sy, sx * cy, cx * cy;
@@ -88,7 +88,8 @@ void Pose::validate(const std::string& what) const {
 }
 
 Mat3 Pose::rotation() const {
-  if (parameterization == PoseParameterization::Euler) return rotation_euler_deg(values[3], values[4], values[5]);
+  if (parameterization == PoseParameterization::Euler)
+    return rotation_euler_deg(values[3], values[4], values[5]);
   return rotation_quaternion(values[3], values[4], values[5], values[6]);
 }
 
@@ -190,8 +191,8 @@ void Imager::validate(const std::string& what) const {
     fail(what, "spacing must be finite and positive");
 }
 
-Imager imager_from_pinhole(const std::string& name, double f_mm, double r0_mm, double s0_mm, int cols, int rows,
-                           double du_mm, double dv_mm, const Mat4& T_w_s, const std::string& what) {
+Imager imager_from_pinhole(const std::string& name, double f_mm, double r0_mm, double s0_mm, int cols,
+                           int rows, double du_mm, double dv_mm, const Mat4& T_w_s, const std::string& what) {
   if (!(f_mm > 0.0) || !std::isfinite(f_mm)) fail(what, "pinhole.f must be finite and > 0");
   if (!std::isfinite(r0_mm) || !std::isfinite(s0_mm)) fail(what, "pinhole.r0/s0 must be finite");
   if (!T_w_s.allFinite()) fail(what, "T_w_s is not finite");

@@ -82,7 +82,7 @@ enum class PoseParameterization { Euler, Quaternion };
 struct Pose {
   PoseParameterization parameterization = PoseParameterization::Euler;
   std::vector<double> values{0, 0, 0, 0, 0, 0};  // 6 (euler) or 7 (quaternion)
-  Vec3 center_w_mm = Vec3::Zero();              // rotation centre c
+  Vec3 center_w_mm = Vec3::Zero();               // rotation centre c
 
   // Throws drrlab::Error naming `what` on a wrong count, non-finite values or a zero quaternion.
   void validate(const std::string& what) const;
@@ -148,7 +148,7 @@ struct Imager {
 // Pinhole form of eq. 6.13 converted to a flat-panel imager (see the header comment).
 // Throws naming `what` if f <= 0 or T_w_s is not rigid (rotation orthonormal to 1e-9,
 // det +1, last row 0 0 0 1).
-Imager imager_from_pinhole(const std::string& name, double f_mm, double r0_mm, double s0_mm, int cols, int rows,
-                           double du_mm, double dv_mm, const Mat4& T_w_s, const std::string& what);
+Imager imager_from_pinhole(const std::string& name, double f_mm, double r0_mm, double s0_mm, int cols,
+                           int rows, double du_mm, double dv_mm, const Mat4& T_w_s, const std::string& what);
 
 }  // namespace drrlab

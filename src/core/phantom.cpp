@@ -118,6 +118,13 @@ EllipsoidPhantom EllipsoidPhantom::shepp_logan_3d(double scale_mm, double densit
   return EllipsoidPhantom(std::move(list), "shepp_logan_3d");
 }
 
+EllipsoidPhantom EllipsoidPhantom::shepp_logan_3d_modified(double scale_mm, double density_scale_per_mm) {
+  static constexpr double kDensity[10] = {1.0, -0.8, -0.2, -0.2, 0.2, 0.2, 0.1, 0.1, 0.2, -0.2};
+  std::vector<Ellipsoid> list = shepp_logan_3d(scale_mm, density_scale_per_mm).ellipsoids();
+  for (size_t n = 0; n < list.size(); ++n) list[n].density_per_mm = kDensity[n] * density_scale_per_mm;
+  return EllipsoidPhantom(std::move(list), "shepp_logan_3d_modified");
+}
+
 bool EllipsoidPhantom::chord_frame(const Prepared& e, const Eigen::Vector3d& a, const Eigen::Vector3d& b,
                                    ChordFrame& f) const {
   f = ChordFrame{};

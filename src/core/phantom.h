@@ -58,6 +58,12 @@ class EllipsoidPhantom {
   // Tomographic Imaging, table 3.2 extended to 3D), its unit cube [-1,1]^3 scaled to
   // +-scale_mm, its densities multiplied by density_scale_per_mm.
   static EllipsoidPhantom shepp_logan_3d(double scale_mm = 100.0, double density_scale_per_mm = 0.02);
+  // The same geometry with the higher-contrast densities of Yu, Ye & Wang (Katsevich-type
+  // algorithms for variable radius spiral cone-beam CT, SPIE 5535, 2004), the "modified" 3D
+  // Shepp-Logan of tomography toolkits: 1, -0.8, -0.2, -0.2, 0.2, 0.2, 0.1, 0.1, 0.2, -0.2, so
+  // the inner structures show in a DRR (scene phantom "shepp-logan-modified", the main job's).
+  static EllipsoidPhantom shepp_logan_3d_modified(double scale_mm = 100.0,
+                                                  double density_scale_per_mm = 0.02);
 
   const std::vector<Ellipsoid>& ellipsoids() const { return ellipsoids_; }
 

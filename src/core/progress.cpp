@@ -30,7 +30,8 @@ double ProgressReporter::elapsed_s() const {
 void ProgressReporter::add(int64_t work) {
   const int64_t now_done = done_.fetch_add(work, std::memory_order_relaxed) + work;
   if (!enabled_) return;
-  const int64_t ns = std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - start_).count();
+  const int64_t ns =
+      std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - start_).count();
   int64_t next = next_draw_ns_.load(std::memory_order_relaxed);
   if (ns < next) return;
   if (!next_draw_ns_.compare_exchange_strong(next, ns + kRedrawNs)) return;  // another thread draws

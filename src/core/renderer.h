@@ -21,9 +21,9 @@
 namespace drrlab {
 
 struct RenderRequest {
-  bool want_U = true;          // line integral of mu (log total attenuation, eq. 3.6)
-  bool want_L = false;         // path length inside the volume / phantom support (mm)
-  bool derivatives = false;    // dU/d(pose parameter) channels, "dU/d" + Pose::parameter_names()
+  bool want_U = true;                    // line integral of mu (log total attenuation, eq. 3.6)
+  bool want_L = false;                   // path length inside the volume / phantom support (mm)
+  bool derivatives = false;              // dU/d(pose parameter) channels, "dU/d" + Pose::parameter_names()
   ProgressReporter* progress = nullptr;  // counts pixels; may be null
 };
 
@@ -70,14 +70,15 @@ void for_each_tile(int rows, int cols, const RenderRequest& request, RenderStats
                    int row_grain = 8, int col_grain = 64) {
   tbb::parallel_for(tbb::blocked_range2d<int>(0, rows, row_grain, 0, cols, col_grain),
                     [&](const tbb::blocked_range2d<int>& tile) {
-    const int64_t steps = body(tile.rows(), tile.cols());
-    const int64_t pixels = static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
-    if (stats) {
-      stats->rays += pixels;
-      stats->voxel_steps += steps;
-    }
-    if (request.progress) request.progress->add(pixels);
-  });
+                      const int64_t steps = body(tile.rows(), tile.cols());
+                      const int64_t pixels =
+                          static_cast<int64_t>(tile.rows().size()) * static_cast<int64_t>(tile.cols().size());
+                      if (stats) {
+                        stats->rays += pixels;
+                        stats->voxel_steps += steps;
+                      }
+                      if (request.progress) request.progress->add(pixels);
+                    });
 }
 
 // Photon fluence of eq. 3.7, f = f0 (r0 / |p3 - p0|)^2 exp(-U), as channel "fluence".

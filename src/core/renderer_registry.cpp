@@ -1,5 +1,7 @@
 #include "core/renderer_registry.h"
 
+#include <algorithm>
+
 #include "core/error.h"
 
 namespace drrlab {
@@ -13,6 +15,15 @@ void RendererRegistry::add(RenderMethod method) {
   DRRLAB_CHECK(!method.name.empty() && method.make, "a render method needs a name and a factory");
   DRRLAB_CHECK(find(method.name) == nullptr, "render method \"" + method.name + "\" registered twice");
   methods_.push_back(std::move(method));
+}
+
+void RendererRegistry::add_module(const std::string& module,
+                                  const std::function<void(RendererRegistry&)>& add_methods) {
+  const std::lock_guard<std::mutex> lock(mutex_);
+  for (const auto& m : modules_)
+    if (m == module) return;
+  modules_.push_back(module);
+  add_methods(*this);
 }
 
 const RenderMethod* RendererRegistry::find(const std::string& name) const {

@@ -10,6 +10,7 @@
 
 #include <functional>
 #include <memory>
+#include <mutex>
 #include <optional>
 #include <string>
 #include <vector>
@@ -55,6 +56,9 @@ class RendererRegistry {
   static RendererRegistry& global();
   // Adds a method; a second method of the same name is an internal error.
   void add(RenderMethod method);
+  // Runs a module's registration `add_methods(*this)` once per module name: the CLI and the tests
+  // may both register a module.
+  void add_module(const std::string& module, const std::function<void(RendererRegistry&)>& add_methods);
   const RenderMethod* find(const std::string& name) const;
   // The names in registration order, and as "a, b, c" for messages.
   std::vector<std::string> names() const;
@@ -62,6 +66,8 @@ class RendererRegistry {
 
  private:
   std::vector<RenderMethod> methods_;
+  std::vector<std::string> modules_;
+  std::mutex mutex_;
 };
 
 }  // namespace drrlab

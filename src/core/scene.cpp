@@ -1,13 +1,12 @@
 #include "core/scene.h"
 
-#include "core/renderer_registry.h"
-
 #include <cmath>
 #include <fstream>
 #include <set>
 #include <sstream>
 
 #include "core/error.h"
+#include "core/renderer_registry.h"
 #include "core/strict_json.h"
 
 namespace drrlab {
@@ -35,8 +34,9 @@ void parse_volume(const json& j, Scene& scene, const std::string& file) {
     const json& p = f.required("phantom");
     if (p.is_string()) {
       vs.phantom_name = p.get<std::string>();
-      if (vs.phantom_name != "shepp-logan")
-        f.error_at("phantom", "unknown phantom \"" + vs.phantom_name + "\" (known: \"shepp-logan\")");
+      if (vs.phantom_name != "shepp-logan" && vs.phantom_name != "shepp-logan-modified")
+        f.error_at("phantom", "unknown phantom \"" + vs.phantom_name +
+                                  "\" (known: \"shepp-logan\", \"shepp-logan-modified\")");
       if (const json* s = f.optional("scale_mm")) {
         vs.scale_mm = number(*s, file, "volume.scale_mm");
         if (!(vs.scale_mm > 0)) f.error_at("scale_mm", "must be > 0");
@@ -55,7 +55,8 @@ void parse_volume(const json& j, Scene& scene, const std::string& file) {
         e.center_mm = vec3(ef.required("center"), file, path + ".center");
         e.semi_axes_mm = vec3(ef.required("semi_axes"), file, path + ".semi_axes");
         if (!(e.semi_axes_mm.minCoeff() > 0)) ef.error_at("semi_axes", "must be > 0");
-        if (const json* r = ef.optional("rotation_deg")) e.rotation_deg = vec3(*r, file, path + ".rotation_deg");
+        if (const json* r = ef.optional("rotation_deg"))
+          e.rotation_deg = vec3(*r, file, path + ".rotation_deg");
         e.density_per_mm = number(ef.required("density"), file, path + ".density");
         ef.finish();
         vs.ellipsoids.push_back(e);
@@ -90,7 +91,8 @@ Imager parse_imager(const json& j, size_t index, const std::string& file) {
   im.name = string(f.required("name"), file, path + ".name");
   if (im.name.empty()) f.error_at("name", "must not be empty");
   const bool flat = f.has("detector"), pin = f.has("pinhole");
-  if (flat == pin) f.error("give exactly one of \"detector\" (with \"source\") and \"pinhole\" (with \"T_w_s\")");
+  if (flat == pin)
+    f.error("give exactly one of \"detector\" (with \"source\") and \"pinhole\" (with \"T_w_s\")");
   auto pixels = [&](const json& v, const std::string& p, int& c, int& r) {
     if (!v.is_array() || v.size() != 2) fail(file, p + ": must be [columns, rows]");
     c = static_cast<int>(integer(v[0], file, p + "[0]", 1, 65536));
@@ -141,31 +143,14 @@ Imager parse_imager(const json& j, size_t index, const std::string& file) {
   return im;
 }
 
-Pose parse_pose(const json& j, size_t index, const std::string& file) {
-  const std::string path = "poses[" + std::to_string(index) + "]";
-  Fields f(j, path, file);
-  Pose pose;
-  const std::string p = string(f.required("parameterization"), file, path + ".parameterization");
-  if (p == "euler")
-    pose.parameterization = PoseParameterization::Euler;
-  else if (p == "quaternion")
-    pose.parameterization = PoseParameterization::Quaternion;
-  else
-    f.error_at("parameterization", "must be \"euler\" or \"quaternion\", got \"" + p + "\"");
-  pose.values = numbers(f.required("values"), file, path + ".values", 0);
-  if (const json* c = f.optional("center")) pose.center_w_mm = vec3(*c, file, path + ".center");
-  f.finish();
-  pose.validate(file + ": " + path);
-  return pose;
-}
-
 void parse_render(const json& j, Scene& scene, const std::string& file) {
   Fields f(j, "render", file);
   RenderSpec& r = scene.render;
   r.method = string(f.required("method"), file, "render.method");
   const RendererRegistry& methods = RendererRegistry::global();
   const RenderMethod* method = methods.find(r.method);
-  if (!method) f.error_at("method", "unknown method \"" + r.method + "\" (known: " + methods.names_text() + ")");
+  if (!method)
+    f.error_at("method", "unknown method \"" + r.method + "\" (known: " + methods.names_text() + ")");
   if (const json* d = f.optional("derivatives")) r.derivatives = boolean(*d, file, "render.derivatives");
   if (const json* c = f.optional("channels")) {
     if (!c->is_array() || c->empty()) f.error_at("channels", "must be a non-empty array of channel names");
@@ -192,11 +177,12 @@ void parse_render(const json& j, Scene& scene, const std::string& file) {
       std::string with;
       for (const auto& name : methods.names())
         if (methods.find(name)->capabilities.float32) with += (with.empty() ? "\"" : ", \"") + name + "\"";
-      f.error_at("precision", "\"float32\" is implemented for method " + with + " only (method \"" + r.method +
-                                  "\" computes in float64)");
+      f.error_at("precision", "\"float32\" is implemented for method " + with + " only (method \"" +
+                                  r.method + "\" computes in float64)");
     }
   }
-  if (const json* t = f.optional("transgraph")) r.transgraph = resolve(scene.file, string(*t, file, "render.transgraph"));
+  if (const json* t = f.optional("transgraph"))
+    r.transgraph = resolve(scene.file, string(*t, file, "render.transgraph"));
   if (const json* fl = f.optional("fluence")) {
     Fields ff(*fl, "render.fluence", file);
     if (const json* v = ff.optional("f0")) r.fluence_f0 = number(*v, file, "render.fluence.f0");
@@ -232,6 +218,23 @@ void parse_output(const json& j, Scene& scene, const std::string& file) {
 
 }  // namespace
 
+Pose parse_pose_json(const json& j, const std::string& file, const std::string& path) {
+  Fields f(j, path, file);
+  Pose pose;
+  const std::string p = string(f.required("parameterization"), file, path + ".parameterization");
+  if (p == "euler")
+    pose.parameterization = PoseParameterization::Euler;
+  else if (p == "quaternion")
+    pose.parameterization = PoseParameterization::Quaternion;
+  else
+    f.error_at("parameterization", "must be \"euler\" or \"quaternion\", got \"" + p + "\"");
+  pose.values = numbers(f.required("values"), file, path + ".values", 0);
+  if (const json* c = f.optional("center")) pose.center_w_mm = vec3(*c, file, path + ".center");
+  f.finish();
+  pose.validate(file + ": " + path);
+  return pose;
+}
+
 bool RenderSpec::wants(const std::string& channel) const {
   for (const auto& c : channels)
     if (c == channel) return true;
@@ -245,7 +248,8 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
   scene.json = j;
   Fields f(j, "", file);
   const std::string version = string(f.required("scene"), file, "scene");
-  if (version != "drrlab-1") f.error_at("scene", "unsupported scene version \"" + version + "\" (this is drrlab-1)");
+  if (version != "drrlab-1")
+    f.error_at("scene", "unsupported scene version \"" + version + "\" (this is drrlab-1)");
   parse_volume(f.required("volume"), scene, file);
   if (const json* a = f.optional("attenuation")) {
     Fields af(*a, "attenuation", file);
@@ -272,11 +276,13 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
   for (size_t n = 0; n < imagers.size(); ++n) {
     scene.imagers.push_back(parse_imager(imagers[n], n, file));
     if (!names.insert(scene.imagers.back().name).second)
-      fail(file, "imagers[" + std::to_string(n) + "].name: duplicate imager name \"" + scene.imagers.back().name + "\"");
+      fail(file, "imagers[" + std::to_string(n) + "].name: duplicate imager name \"" +
+                     scene.imagers.back().name + "\"");
   }
   const json& poses = f.required("poses");
   if (!poses.is_array() || poses.empty()) f.error_at("poses", "must be a non-empty array");
-  for (size_t n = 0; n < poses.size(); ++n) scene.poses.push_back(parse_pose(poses[n], n, file));
+  for (size_t n = 0; n < poses.size(); ++n)
+    scene.poses.push_back(parse_pose_json(poses[n], file, "poses[" + std::to_string(n) + "]"));
   parse_render(f.required("render"), scene, file);
   parse_output(f.required("output"), scene, file);
   // The transgraph section belongs to `drrlab transgraph build` (a later issue); it is
@@ -315,7 +321,7 @@ Scene read_scene_file(const std::filesystem::path& file) {
 json default_scene_json() {
   return json::parse(R"({
     "scene": "drrlab-1",
-    "volume": { "phantom": "shepp-logan", "scale_mm": 100.0 },
+    "volume": { "phantom": "shepp-logan-modified", "scale_mm": 100.0 },
     "imagers": [
       { "name": "ap",
         "source": [0.0, -1000.0, 0.0],

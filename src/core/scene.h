@@ -36,7 +36,7 @@ struct VolumeSpec {
   // Exactly one of file / phantom.
   std::filesystem::path file;  // resolved against the scene folder
   bool is_phantom = false;
-  std::string phantom_name;  // "shepp-logan" or "ellipsoids"
+  std::string phantom_name;  // "shepp-logan", "shepp-logan-modified" or "ellipsoids"
   std::vector<EllipsoidSpec> ellipsoids;
   double scale_mm = 100.0;
   double density_scale_per_mm = 0.02;
@@ -87,6 +87,10 @@ struct Scene {
 // paths. Throws drrlab::Error "<file>: <json.path>: <what is wrong>".
 Scene parse_scene(const nlohmann::json& json, const std::filesystem::path& file);
 Scene read_scene_file(const std::filesystem::path& file);
+// Parses one pose object ({"parameterization", "values", "center"}) as strictly as the scene's
+// poses[n]; `path` is its JSON path in messages ("poses[0]", "transgraph.nominal_pose"). Throws
+// drrlab::Error "<file>: <path>.<field>: <what is wrong>".
+Pose parse_pose_json(const nlohmann::json& j, const std::string& file, const std::string& path);
 
 // The README's main job: the built-in 3D Shepp-Logan phantom rendered analytically
 // by an AP imager (source 1000 mm before the isocentre, detector 500 mm behind it).

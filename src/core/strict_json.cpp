@@ -13,7 +13,9 @@ Fields::Fields(const json& j, std::string path, std::string file)
 
 void Fields::error(const std::string& msg) const { fail(file_, (path_.empty() ? "" : path_ + ": ") + msg); }
 
-void Fields::error_at(const std::string& key, const std::string& msg) const { fail(file_, child(key) + ": " + msg); }
+void Fields::error_at(const std::string& key, const std::string& msg) const {
+  fail(file_, child(key) + ": " + msg);
+}
 
 std::string Fields::child(const std::string& key) const { return path_.empty() ? key : path_ + "." + key; }
 
@@ -55,7 +57,8 @@ std::vector<double> numbers(const json& v, const std::string& file, const std::s
   if (count && v.size() != count)
     fail(file, path + ": must have " + std::to_string(count) + " numbers, got " + std::to_string(v.size()));
   std::vector<double> out;
-  for (size_t n = 0; n < v.size(); ++n) out.push_back(number(v[n], file, path + "[" + std::to_string(n) + "]"));
+  for (size_t n = 0; n < v.size(); ++n)
+    out.push_back(number(v[n], file, path + "[" + std::to_string(n) + "]"));
   return out;
 }
 

@@ -27,7 +27,7 @@ class Fields {
   const json* optional(const std::string& key);  // marks the key as asked for
   const json& required(const std::string& key);  // error "missing required field" if absent
   bool has(const std::string& key) const { return j_.contains(key); }
-  void finish() const;                           // error on the first key never asked for
+  void finish() const;  // error on the first key never asked for
 
  private:
   const json& j_;

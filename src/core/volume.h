@@ -40,7 +40,9 @@ struct Volume {
   // CT-frame centre of the voxel grid (mean of the first and last voxel centres).
   Eigen::Vector3d center_ct_mm() const;
   // Physical size along each axis: dims * spacing (faces to faces).
-  Eigen::Vector3d extent_mm() const { return spacing_mm.cwiseProduct(Eigen::Vector3d(dims[0], dims[1], dims[2])); }
+  Eigen::Vector3d extent_mm() const {
+    return spacing_mm.cwiseProduct(Eigen::Vector3d(dims[0], dims[1], dims[2]));
+  }
 };
 
 // Throws unless dims are positive, their product does not overflow, the buffer

@@ -5,12 +5,12 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
-#include "drrlab/version.h"
-#include "pipeline/pipeline.h"
 #include "core/atomic_file.h"
 #include "core/error.h"
 #include "core/hash.h"
 #include "core/scene.h"
+#include "drrlab/version.h"
+#include "pipeline/pipeline.h"
 
 namespace drrlab {
 
@@ -48,7 +48,8 @@ void write_golden_manifest(const std::filesystem::path& manifest, const std::vec
   json j;
   j["about"] =
       "Golden DRRs of analytic-phantom scenes. Regenerate only with `drrlab golden regenerate`; "
-      "tests/golden_test.cpp renders every scene and compares within the tolerance (max |a-b| / max |ref| per "
+      "tests/golden_test.cpp renders every scene and compares within the tolerance (max |a-b| / max |ref| "
+      "per "
       "channel). checksum: FNV-1a 64 of the float32 pixel data.";
   j["cases"] = json::array();
   for (const auto& c : cases) {
@@ -90,7 +91,8 @@ GoldenCheck check_golden_case(const GoldenCase& c, const std::filesystem::path& 
   const auto golden = read_exr(dir / c.exr);
   const std::string sum = data_checksum(golden);
   if (sum != c.checksum) {
-    out.message = "golden file " + (dir / c.exr).string() + " has checksum " + sum + ", manifest says " + c.checksum;
+    out.message =
+        "golden file " + (dir / c.exr).string() + " has checksum " + sum + ", manifest says " + c.checksum;
     return out;
   }
   const Scene scene = read_scene_file(dir / c.scene);
@@ -110,8 +112,8 @@ GoldenCheck check_golden_case(const GoldenCase& c, const std::filesystem::path& 
     if (!(d.max_rel <= it->second) || d.nonfinite > 0) {
       out.passed = false;
       char buf[256];
-      std::snprintf(buf, sizeof buf, "%s/%s: max_rel %.3e > tolerance %.1e; ", d.part.c_str(), d.channel.c_str(),
-                    d.max_rel, it->second);
+      std::snprintf(buf, sizeof buf, "%s/%s: max_rel %.3e > tolerance %.1e; ", d.part.c_str(),
+                    d.channel.c_str(), d.max_rel, it->second);
       out.message += buf;
     }
   }

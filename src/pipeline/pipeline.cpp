@@ -1,17 +1,19 @@
 #include "pipeline/pipeline.h"
 
+#include <unistd.h>
 
 #include "core/error.h"
-
-#include <unistd.h>
 
 namespace drrlab {
 
 EllipsoidPhantom make_phantom(const VolumeSpec& spec) {
   if (spec.phantom_name == "shepp-logan")
     return EllipsoidPhantom::shepp_logan_3d(spec.scale_mm, spec.density_scale_per_mm);
+  if (spec.phantom_name == "shepp-logan-modified")
+    return EllipsoidPhantom::shepp_logan_3d_modified(spec.scale_mm, spec.density_scale_per_mm);
   std::vector<Ellipsoid> list;
-  for (const auto& e : spec.ellipsoids) list.push_back({e.center_mm, e.semi_axes_mm, e.rotation_deg, e.density_per_mm});
+  for (const auto& e : spec.ellipsoids)
+    list.push_back({e.center_mm, e.semi_axes_mm, e.rotation_deg, e.density_per_mm});
   return EllipsoidPhantom(list, "volume.phantom");
 }
 
@@ -42,10 +44,12 @@ RenderRequest request_for(const Scene& scene) {
 std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& data) {
   const RenderMethod* method = RendererRegistry::global().find(scene.render.method);
   if (!method)
-    fail(scene.file.string(), "render.method: \"" + scene.render.method + "\" is not available in this build");
+    fail(scene.file.string(),
+         "render.method: \"" + scene.render.method + "\" is not available in this build");
   if (scene.mu_air_per_mm != 0.0 && scene.render.derivatives)
     fail(scene.file.string(),
-         "attenuation.mu_air_per_mm: not with render.derivatives (the air term's pose derivative, -mu_air dL/dpose, "
+         "attenuation.mu_air_per_mm: not with render.derivatives (the air term's pose derivative, -mu_air "
+         "dL/dpose, "
          "is not computed by any renderer); set mu_air_per_mm to 0 or derivatives to false");
   if (scene.render.derivatives && !method->capabilities.derivatives)
     fail(scene.file.string(), "render.derivatives: " + method->no_derivatives_reason);
@@ -127,8 +131,8 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   if (air) request.want_L = request.want_U = true;  // U += mu_air (|p3 - p0| - L)
   int64_t total_pixels = 0;
   for (const auto& im : scene.imagers) total_pixels += static_cast<int64_t>(im.cols) * im.rows;
-  ProgressReporter bar("render " + scene.render.method, total_pixels * static_cast<int64_t>(scene.poses.size()),
-                       progress);
+  ProgressReporter bar("render " + scene.render.method,
+                       total_pixels * static_cast<int64_t>(scene.poses.size()), progress);
   request.progress = &bar;
   RenderStats stats;
   const std::string scene_text = scene.json.dump();
@@ -163,7 +167,8 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
     if (scene.preview) {
       const auto png = output_path_for_pose(scene.preview->path, p, scene.poses.size());
       const Image& img = parts.front().image;
-      write_png_preview(png, img.channel(scene.preview->channel), img.width, img.height, scene.preview->window);
+      write_png_preview(png, img.channel(scene.preview->channel), img.width, img.height,
+                        scene.preview->window);
       report.written.push_back(png);
     }
   }

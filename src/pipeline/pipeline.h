@@ -46,6 +46,7 @@ struct SceneRenderReport {
 // write one EXR per pose (one part per imager, scene/pose/version attributes) and the
 // optional PNG preview, each file atomically. `output` overrides scene.output_path.
 // Writability of the output folder is checked before any rendering.
-SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output = {}, bool progress = true);
+SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output = {},
+                               bool progress = true);
 
 }  // namespace drrlab

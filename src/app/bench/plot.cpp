@@ -9,10 +9,10 @@
 #include <limits>
 #include <system_error>
 
-
 #include "core/atomic_file.h"
 #include "core/error.h"
 #include "core/opencv.h"
+#include "core/png.h"
 
 namespace drrlab {
 
@@ -300,45 +300,29 @@ void write_plot_png(const fs::path& path, const std::string& title, const std::s
   }
   if (!series.empty()) cv::rectangle(img, {lx - 10, kTop}, {kWidth - 8, ly - 8}, kMajorGrid, 1);
 
-  std::vector<uchar> png;
-  std::string why = "OpenCV could not encode it";
-  bool ok = false;
-  try {
-    ok = cv::imencode(".png", img, png);
-  } catch (const cv::Exception& e) {
-    why = e.what();
-    for (char& c : why)
-      if (c == '\n') c = ' ';
+  // BGR (OpenCV's drawing order) to RGB, encoded by libpng (core/png.h).
+  Png8 rgb;
+  rgb.width = img.cols;
+  rgb.height = img.rows;
+  rgb.channels = 3;
+  rgb.pixels.resize(static_cast<size_t>(img.cols) * img.rows * 3);
+  for (int y = 0; y < img.rows; ++y) {
+    const uint8_t* row = img.ptr<uint8_t>(y);
+    uint8_t* out = rgb.pixels.data() + static_cast<size_t>(y) * img.cols * 3;
+    for (int x = 0; x < img.cols; ++x)
+      for (int c = 0; c < 3; ++c) out[3 * x + c] = row[3 * x + 2 - c];
   }
-  if (!ok) fail(ctx, "cannot write plot PNG: " + why);
-  write_file_atomically(path, std::string_view(reinterpret_cast<const char*>(png.data()), png.size()), "plot PNG");
+  write_file_atomically(path, encode_png(rgb, ctx), "plot PNG");
 }
 
 RgbRaster read_png_rgb(const fs::path& path) {
-  // Checked here because cv::imread only warns on stderr and returns an empty image.
   std::error_code ec;
   if (!fs::is_regular_file(path, ec)) fail(path.string(), "cannot read PNG: no such file");
-  cv::Mat bgr;
-  try {
-    bgr = cv::imread(path.string(), cv::IMREAD_COLOR);
-  } catch (const cv::Exception& e) {
-    fail(path.string(), std::string("cannot read PNG: ") + e.what());
-  }
-  if (bgr.empty() || bgr.type() != CV_8UC3)
-    fail(path.string(), "cannot read PNG: OpenCV could not decode it");
+  Png8 png = read_png_rgb8(path);
   RgbRaster r;
-  r.width = bgr.cols;
-  r.height = bgr.rows;
-  r.rgb.resize(static_cast<size_t>(r.width) * static_cast<size_t>(r.height) * 3);
-  for (int y = 0; y < bgr.rows; ++y) {
-    const uint8_t* row = bgr.ptr<uint8_t>(y);
-    uint8_t* out = r.rgb.data() + static_cast<size_t>(y) * static_cast<size_t>(r.width) * 3;
-    for (int x = 0; x < bgr.cols; ++x) {
-      out[3 * x + 0] = row[3 * x + 2];
-      out[3 * x + 1] = row[3 * x + 1];
-      out[3 * x + 2] = row[3 * x + 0];
-    }
-  }
+  r.width = png.width;
+  r.height = png.height;
+  r.rgb = std::move(png.pixels);
   return r;
 }
 

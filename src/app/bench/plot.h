@@ -26,8 +26,7 @@ struct Series {
 void write_plot_png(const std::filesystem::path& path, const std::string& title, const std::string& x_label,
                     const std::string& y_label, const std::vector<Series>& series, bool log_x, bool log_y);
 
-// An 8-bit RGB raster read back with OpenCV, for tests and tools that check a written PNG
-// (the library links OpenCV privately, so its headers are not visible to them).
+// An 8-bit RGB raster read back (libpng, core/png.h), for tests and tools that check a written PNG.
 struct RgbRaster {
   int width = 0, height = 0;
   std::vector<uint8_t> rgb;  // row-major, 3 bytes per pixel, R G B

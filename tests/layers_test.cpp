@@ -1,0 +1,135 @@
+// The layers (README, "Layers"): no file includes a header of a layer above its own, and every
+// quoted include names its module ("core/volume.h", "reference/exact_caster.h"). The layers,
+// bottom to top:
+//   core        src/core/             imaging model, volumes, images, scenes, renderer interface
+//                                     and registry, phantoms, shared utilities
+//   pipeline    src/pipeline/         scene -> renders via the registry; golden files
+//   reference   reference/            golden producers (exact, trilinear, sampled, analytic)
+//   oracle      reference/oracle/     the float64 Siddon test oracle
+//   transgraph  reference/transgraph/ the Transgraph, built by the golden producers
+//   gl, calib   gl/, calib/           the OpenGL cross-check, imager calibration
+//   app         src/app/              the drrlab CLI and its benches
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <regex>
+#include <set>
+#include <sstream>
+#include <string>
+#include <vector>
+
+namespace drrlab {
+namespace {
+
+namespace fs = std::filesystem;
+
+// The layer of a source file (by its path from the project root), or "" when it has none.
+std::string layer_of_file(const std::string& rel) {
+  auto starts = [&](const char* p) { return rel.rfind(p, 0) == 0; };
+  if (starts("src/core/")) return "core";
+  if (starts("src/pipeline/")) return "pipeline";
+  if (starts("src/app/")) return "app";
+  if (starts("reference/oracle/")) return "oracle";
+  if (starts("reference/transgraph/")) return "transgraph";
+  if (starts("reference/")) return "reference";
+  if (starts("gl/")) return "gl";
+  if (starts("calib/")) return "calib";
+  return "";
+}
+
+// The layer an include names ("" when it names no module).
+std::string layer_of_include(const std::string& inc) {
+  if (inc == "drrlab/version.h") return "generated";
+  auto starts = [&](const char* p) { return inc.rfind(p, 0) == 0; };
+  if (starts("core/")) return "core";
+  if (starts("pipeline/")) return "pipeline";
+  if (starts("app/")) return "app";
+  if (starts("reference/oracle/")) return "oracle";
+  if (starts("reference/transgraph/")) return "transgraph";
+  if (starts("reference/")) return "reference";
+  if (starts("gl/")) return "gl";
+  if (starts("calib/")) return "calib";
+  if (starts("tests/")) return "tests";
+  return "";
+}
+
+const std::map<std::string, std::set<std::string>>& allowed() {
+  static const std::map<std::string, std::set<std::string>> kAllowed = {
+      {"core", {"core", "generated"}},
+      {"pipeline", {"core", "pipeline", "generated"}},
+      {"reference", {"core", "reference", "generated"}},
+      {"oracle", {"core", "oracle", "generated"}},
+      {"transgraph", {"core", "reference", "transgraph", "generated"}},
+      {"gl", {"core", "gl", "generated"}},
+      {"calib", {"core", "calib", "generated"}},
+      {"app", {"core", "pipeline", "reference", "oracle", "transgraph", "gl", "calib", "app", "generated"}},
+  };
+  return kAllowed;
+}
+
+// The violations in one file's text: "file:line: includes X (layer a -> b)".
+std::vector<std::string> violations(const std::string& rel, const std::string& text) {
+  std::vector<std::string> out;
+  const std::string layer = layer_of_file(rel);
+  if (layer.empty()) return out;
+  static const std::regex kInclude(R"(^\s*#\s*include\s*"([^"]+)\")");
+  std::istringstream in(text);
+  std::string line;
+  for (int n = 1; std::getline(in, line); ++n) {
+    std::smatch m;
+    if (!std::regex_search(line, m, kInclude)) continue;
+    const std::string inc = m[1];
+    const std::string to = layer_of_include(inc);
+    const std::string where = rel + ":" + std::to_string(n) + ": includes \"" + inc + "\"";
+    if (to.empty())
+      out.push_back(where + " (name the module: \"core/...\", \"reference/...\")");
+    else if (!allowed().at(layer).count(to))
+      out.push_back(where + " (layer " + layer + " may not include layer " + to + ")");
+  }
+  return out;
+}
+
+TEST(Layers, NoIncludeCrossesALayerUpward) {
+  const fs::path root = DRRLAB_SOURCE_DIR;
+  int files = 0;
+  std::vector<std::string> all;
+  for (const char* top : {"src", "reference", "gl", "calib"}) {
+    if (!fs::exists(root / top)) continue;
+    for (const auto& e : fs::recursive_directory_iterator(root / top)) {
+      const std::string ext = e.path().extension().string();
+      if (!e.is_regular_file() || (ext != ".h" && ext != ".cpp" && ext != ".hpp" && ext != ".cc")) continue;
+      const std::string rel = fs::relative(e.path(), root).generic_string();
+      ASSERT_FALSE(layer_of_file(rel).empty())
+          << rel << " is in no layer (a new folder? add it here and to the README)";
+      std::ifstream f(e.path());
+      const std::string text((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+      for (auto& v : violations(rel, text)) all.push_back(v);
+      ++files;
+    }
+  }
+  EXPECT_GT(files, 40);
+  std::string list;
+  for (const auto& v : all) list += "\n  " + v;
+  EXPECT_TRUE(all.empty()) << all.size() << " upward or unnamed includes:" << list;
+}
+
+// The check itself catches what it must (so an empty result above means something).
+TEST(Layers, TheCheckFindsUpwardAndUnnamedIncludes) {
+  EXPECT_EQ(violations("src/core/scene.cpp", "#include \"pipeline/pipeline.h\"\n").size(), 1u);
+  EXPECT_EQ(violations("src/core/scene.cpp", "#include \"reference/trilinear.h\"\n").size(), 1u);
+  EXPECT_EQ(violations("reference/trilinear.cpp", "#include \"reference/transgraph/transgraph.h\"\n").size(),
+            1u);
+  EXPECT_EQ(violations("reference/exact_caster.cpp", "  #  include \"pipeline/golden.h\"\n").size(), 1u);
+  EXPECT_EQ(violations("gl/accumulator.cpp", "#include \"reference/exact_caster.h\"\n").size(), 1u);
+  EXPECT_EQ(violations("src/pipeline/golden.cpp", "#include \"app/commands.h\"\n").size(), 1u);
+  EXPECT_EQ(violations("src/core/image.cpp", "#include \"volume.h\"\n").size(), 1u);  // names no module
+  EXPECT_TRUE(violations("src/app/main.cpp", "#include \"reference/methods.h\"\n#include \"core/error.h\"\n")
+                  .empty());
+  EXPECT_TRUE(violations("reference/transgraph/build.cpp", "#include \"reference/trilinear.h\"\n").empty());
+  EXPECT_TRUE(violations("src/core/scene.cpp", "#include <vector>\n#include \"drrlab/version.h\"\n").empty());
+}
+
+}  // namespace
+}  // namespace drrlab
