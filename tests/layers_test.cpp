@@ -25,34 +25,25 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// The layer of a source file (by its path from the project root), or "" when it has none.
-std::string layer_of_file(const std::string& rel) {
-  auto starts = [&](const char* p) { return rel.rfind(p, 0) == 0; };
-  if (starts("src/core/")) return "core";
-  if (starts("src/pipeline/")) return "pipeline";
-  if (starts("src/app/")) return "app";
-  if (starts("reference/oracle/")) return "oracle";
-  if (starts("reference/transgraph/")) return "transgraph";
-  if (starts("reference/")) return "reference";
-  if (starts("gl/")) return "gl";
-  if (starts("calib/")) return "calib";
+// The layer a module path names ("core/volume.h", "reference/oracle/siddon.h"; "" when none). An
+// include is a module path; a source file's module path is its path from the root without "src/".
+std::string layer_of(const std::string& module_path) {
+  if (module_path == "drrlab/version.h") return "generated";
+  static const std::pair<const char*, const char*> kPrefixes[] = {{"core/", "core"},
+                                                                  {"pipeline/", "pipeline"},
+                                                                  {"app/", "app"},
+                                                                  {"reference/oracle/", "oracle"},
+                                                                  {"reference/transgraph/", "transgraph"},
+                                                                  {"reference/", "reference"},
+                                                                  {"gl/", "gl"},
+                                                                  {"calib/", "calib"},
+                                                                  {"tests/", "tests"}};
+  for (const auto& [prefix, layer] : kPrefixes)
+    if (module_path.rfind(prefix, 0) == 0) return layer;
   return "";
 }
-
-// The layer an include names ("" when it names no module).
-std::string layer_of_include(const std::string& inc) {
-  if (inc == "drrlab/version.h") return "generated";
-  auto starts = [&](const char* p) { return inc.rfind(p, 0) == 0; };
-  if (starts("core/")) return "core";
-  if (starts("pipeline/")) return "pipeline";
-  if (starts("app/")) return "app";
-  if (starts("reference/oracle/")) return "oracle";
-  if (starts("reference/transgraph/")) return "transgraph";
-  if (starts("reference/")) return "reference";
-  if (starts("gl/")) return "gl";
-  if (starts("calib/")) return "calib";
-  if (starts("tests/")) return "tests";
-  return "";
+std::string layer_of_file(const std::string& rel) {
+  return layer_of(rel.rfind("src/", 0) == 0 ? rel.substr(4) : rel);
 }
 
 const std::map<std::string, std::set<std::string>>& allowed() {
@@ -81,7 +72,7 @@ std::vector<std::string> violations(const std::string& rel, const std::string& t
     std::smatch m;
     if (!std::regex_search(line, m, kInclude)) continue;
     const std::string inc = m[1];
-    const std::string to = layer_of_include(inc);
+    const std::string to = layer_of(inc);
     const std::string where = rel + ":" + std::to_string(n) + ": includes \"" + inc + "\"";
     if (to.empty())
       out.push_back(where + " (name the module: \"core/...\", \"reference/...\")");
