@@ -1,4 +1,4 @@
-// The one checked file writer (src/atomic_file.h): a file appears whole or not at all, and a
+// The one checked file writer (core/atomic_file.h): a file appears whole or not at all, and a
 // write that fails part-way (file-size limit, full disk) leaves no file and says so in one line.
 // Stiff cases: a write refused by the kernel part-way (RLIMIT_FSIZE gives EFBIG after N bytes),
 // a short count against the size a format expects, a read-back check that fails, a target
@@ -162,6 +162,17 @@ TEST(AtomicFile, BadTargetsAreRefusedBeforeAnyByte) {
   EXPECT_NE(msg.find("rename failed"), std::string::npos) << msg;
   EXPECT_EQ(files_in(dir), std::vector<std::string>{"taken.exr"});
   EXPECT_TRUE(fs::is_directory(dir / "taken.exr"));
+}
+
+// After a failure the writer refuses to go on (no spin, no write to a closed descriptor).
+TEST(AtomicFile, AFailedWriterRefusesFurtherUse) {
+  const fs::path dir = test::scratch_dir();
+  AtomicFile out(dir / "x.bin", "file");
+  out.write(pattern(100));
+  EXPECT_FALSE(error_of([&] { out.commit(99); }).empty());  // a short count: failed
+  EXPECT_NE(error_of([&] { out.write(pattern(10)); }).find("after close or a failure"), std::string::npos);
+  EXPECT_NE(error_of([&] { out.rename(); }).find("after a failure"), std::string::npos);
+  EXPECT_TRUE(files_in(dir).empty());
 }
 
 TEST(AtomicFile, AnAbandonedWriterRemovesItsTemporary) {

@@ -183,6 +183,52 @@ INSTANTIATE_TEST_SUITE_P(EveryValueTypeAndLayout, TransgraphShardsLarge,
 
 // A truncated or altered file is reported as such by the header check (`transgraph info`): the
 // size against the header's, and the checksum with verify_checksum.
+// Stiff case: a hostile header whose sizes would overflow the size computation (ns * nt past
+// 2^64, a negative value range) is refused as corrupt, not accepted as matching some file size.
+TEST(TransgraphFile, HeadersWhoseSizesOverflowAreRefused) {
+  const ShardScene sc;
+  const auto dir = test::scratch_dir();
+  const auto good = dir / "good.tg";
+  write_transgraph(good, sc.build(), sc.imagers, sc.mu);
+  const std::string bytes = test::read_text(good);
+  uint64_t len = 0;
+  std::memcpy(&len, bytes.data() + 16, 8);
+  const size_t data_at = (24 + len + 7) / 8 * 8;
+  // The same file with its header replaced (magic, version, new length, header, padding, rest).
+  auto with_header = [&](const nlohmann::json& h, const std::string& name) {
+    const std::string text = h.dump();
+    std::string out = bytes.substr(0, 16);
+    const uint64_t n = text.size();
+    out.append(reinterpret_cast<const char*>(&n), 8);
+    out += text;
+    out.append((8 - out.size() % 8) % 8, '\0');
+    out += bytes.substr(data_at);
+    test::write_text(dir / name, out);
+    return dir / name;
+  };
+  const nlohmann::json h = read_transgraph_header(good, false);
+  for (const auto& [field, value] :
+       std::vector<std::pair<std::string, nlohmann::json>>{{"ns", int64_t{1} << 32},
+                                                           {"nt", int64_t{1} << 40},
+                                                           {"ns", -3},
+                                                           {"value_count", int64_t{1} << 60}}) {
+    nlohmann::json bad = h;
+    bad["tables"][0][field] = value;
+    const auto file = with_header(bad, "bad.tg");
+    expect_error([&] { read_transgraph_header(file, false); }, {file.string(), "corrupt Transgraph header"});
+  }
+  // Many tables whose sizes add past 2^64.
+  nlohmann::json many = h;
+  for (int n = 0; n < 40; ++n) {
+    nlohmann::json t = h["tables"][0];
+    t["ns"] = 2147483647;
+    t["nt"] = 2147483647;
+    many["tables"].push_back(t);
+  }
+  const auto file = with_header(many, "many.tg");
+  expect_error([&] { read_transgraph_header(file, false); }, {file.string(), "overflow"});
+}
+
 TEST(TransgraphFile, TruncatedAndCorruptFilesAreReportedAsSuch) {
   const ShardScene sc;
   const auto dir = test::scratch_dir();

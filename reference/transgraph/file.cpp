@@ -141,21 +141,25 @@ std::string full_header_text(const Transgraph& tg, const std::vector<Imager>& im
 
 namespace tg_internal {
 
-// Maps and checks a file; returns the mapping, the header and the data offset.
 // The size in bytes a Transgraph file (complete or shard) must have by its header: per table
 // the sub-array records, the values and the padding to 8 bytes, then the 8-byte checksum. Throws
 // naming `file` when the header lacks what the size needs.
 uint64_t file_bytes_by_header(const json& h, size_t data_offset, const std::string& file) {
   uint64_t bytes = data_offset;
+  // Hostile headers: every count within the readers' own limits, every sum checked for overflow.
+  auto add = [&](uint64_t n) {
+    if (__builtin_add_overflow(bytes, n, &bytes))
+      fail(file, "corrupt Transgraph header (table sizes overflow)");
+  };
   try {
     const bool shard = h.at("format") == "drrlab transgraph shard";
-    const json full = shard ? json::parse(h.at("transgraph_header").get<std::string>()) : json();
     for (const json& t : h.at("tables")) {
       const int64_t ns = t.at("ns").get<int64_t>(), nt = t.at("nt").get<int64_t>();
       int64_t values = 0;
       size_t value_bytes = sizeof(float);  // shards hold float32
       if (shard) {
         const auto range = t.at("values").get<std::array<int64_t, 2>>();
+        if (range[0] < 0 || range[1] < range[0]) fail(file, "corrupt Transgraph header (value range)");
         values = range[1] - range[0];
       } else {
         TransgraphValueType type = TransgraphValueType::kFloat32;
@@ -164,17 +168,24 @@ uint64_t file_bytes_by_header(const json& h, size_t data_offset, const std::stri
         value_bytes = transgraph_value_bytes(type);
         values = t.at("value_count").get<int64_t>();
       }
-      if (ns < 0 || nt < 0 || values < 0 || ns * nt > (int64_t{1} << 40) || values > (int64_t{1} << 50))
+      constexpr int64_t kInt32Max = 2147483647;
+      if (ns < 0 || nt < 0 || ns > kInt32Max || nt > kInt32Max || values < 0 || values > (int64_t{1} << 50))
         fail(file, "corrupt Transgraph header (table sizes)");
-      bytes += static_cast<uint64_t>(ns * nt) * 24;
-      bytes = (bytes + static_cast<uint64_t>(values) * value_bytes + 7) / 8 * 8;
+      uint64_t records = 0;
+      if (__builtin_mul_overflow(static_cast<uint64_t>(ns) * static_cast<uint64_t>(nt), uint64_t{24},
+                                 &records))
+        fail(file, "corrupt Transgraph header (table sizes overflow)");
+      add(records);
+      add(static_cast<uint64_t>(values) * value_bytes);
+      add((8 - bytes % 8) % 8);
     }
   } catch (const Error&) {
     throw;
   } catch (const std::exception& e) {
     fail(file, std::string("corrupt Transgraph header: ") + e.what());
   }
-  return bytes + 8;
+  add(8);
+  return bytes;
 }
 
 // Maps a Transgraph file and checks its magic, version, header, size (against the size its header
@@ -215,8 +226,12 @@ std::shared_ptr<Mapping> map_checked(const std::filesystem::path& path, json* he
     fail(file, std::string("corrupt Transgraph header: ") + e.what());
   }
   *data_offset = (24 + header_len + 7) / 8 * 8;
-  if (!header->is_object() || !header->contains("format"))
-    fail(file, "corrupt Transgraph header (no format)");
+  const std::string format =
+      header->is_object() && header->contains("format") && (*header)["format"].is_string()
+          ? (*header)["format"].get<std::string>()
+          : std::string();
+  if (format != kFormat && format != kShardFormat)
+    fail(file, "not a Transgraph file (header format \"" + format + "\")");
   const uint64_t expect = file_bytes_by_header(*header, *data_offset, file);
   if (m->size < expect)
     fail(file, "truncated Transgraph file: " + byte_count(m->size) + ", its header describes " +

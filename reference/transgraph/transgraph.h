@@ -116,7 +116,7 @@ namespace drrlab {
 
 // Value types of the table (scene-v1 transgraph.value_type; recorded per table in the file header):
 //   float32      IEEE binary32.
-//   float16      IEEE binary16 (half_from_float / half_to_float: portable bit manipulation, no F16C).
+//   float16      IEEE binary16 (half_from_float / half_to_float: Imath::half).
 //   quantised16  uint16 q with value = offset + scale q, per table (imager): offset = the table's
 //                minimum, scale = (maximum - minimum) / 65535, q = round((value - offset) / scale)
 //                (scale 0 when every value is equal: q = 0). Scale and offset are in the header.

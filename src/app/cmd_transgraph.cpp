@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "app/commands.h"
+#include "core/atomic_file.h"
 #include "core/error.h"
 #include "pipeline/pipeline.h"
 #include "reference/transgraph/transgraph.h"
@@ -37,6 +38,7 @@ void add_transgraph_command(CLI::App& app, Common& common) {
     const auto guard = apply_common(common);
     std::array<int32_t, 2> shard{0, 0};
     if (!args->shard.empty()) shard = parse_transgraph_shard(args->shard, "--shard");
+    check_output_folder(args->out);  // before a build that may take hours
     const Scene scene = read_scene_file(args->scene);
     const TransgraphSettings st = parse_transgraph_settings(scene);
     const SceneData data = load_scene_data(scene);
@@ -62,6 +64,7 @@ void add_transgraph_command(CLI::App& app, Common& common) {
   merge->add_option("SHARDS", args->shards, "every shard file of the build, in any order")->required();
   merge->callback([&common, args] {
     const auto guard = apply_common(common);
+    check_output_folder(args->out);
     std::vector<std::filesystem::path> shards(args->shards.begin(), args->shards.end());
     const int32_t n = merge_transgraph_shards(args->out, shards);
     std::printf("wrote %s (merged %d shards)\n", args->out.c_str(), n);

@@ -53,11 +53,11 @@ void check_output_folder(const fs::path& target) {
 AtomicFile::AtomicFile(const fs::path& target, std::string what) : target_(target), what_(std::move(what)) {
   check_output_folder(target_);
   temp_ = temp_sibling(target_);
+  buffer_.resize(kBufferBytes);  // before the file exists: a failed allocation leaves nothing behind
   fd_ = ::open(temp_.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0666);
   if (fd_ < 0)
     fail(target_.string(),
          "cannot write the " + what_ + ": cannot create a file in its folder: " + errno_text(errno));
-  buffer_.resize(kBufferBytes);
 }
 
 AtomicFile::~AtomicFile() {
@@ -69,6 +69,7 @@ AtomicFile::~AtomicFile() {
 }
 
 void AtomicFile::fail_here(const std::string& why) {
+  failed_ = true;
   if (fd_ >= 0) ::close(fd_);
   fd_ = -1;
   std::error_code ec;
@@ -90,7 +91,7 @@ void AtomicFile::flush() {
 }
 
 void AtomicFile::write(const void* data, size_t n) {
-  DRRLAB_CHECK(!closed_, "AtomicFile::write after close");
+  DRRLAB_CHECK(!closed_ && !failed_, "AtomicFile::write after close or a failure");
   const auto* p = static_cast<const char*>(data);
   while (n > 0) {
     const size_t m = std::min(n, buffer_.size() - buffered_);
@@ -103,12 +104,18 @@ void AtomicFile::write(const void* data, size_t n) {
 }
 
 void AtomicFile::close(std::optional<uint64_t> expected_bytes, const Verify& verify) {
-  DRRLAB_CHECK(!closed_, "AtomicFile::close twice");
+  DRRLAB_CHECK(!closed_ && !failed_, "AtomicFile::close twice or after a failure");
   flush();
   std::vector<char>().swap(buffer_);
   if (expected_bytes && *expected_bytes != written_)
     fail_here("wrote " + std::to_string(written_) + " bytes but the file should have " +
               std::to_string(*expected_bytes));
+  // On the disk, not only in the page cache: a rename must never publish data that a crash (or a
+  // write error reported only at write-back, EIO or ENOSPC on a network file system) can lose.
+  int synced;
+  do synced = ::fsync(fd_);
+  while (synced != 0 && errno == EINTR);
+  if (synced != 0) fail_here("fsync failed: " + errno_text(errno));
   struct stat sb {};
   if (::fstat(fd_, &sb) != 0) fail_here("cannot stat the written file: " + errno_text(errno));
   if (static_cast<uint64_t>(sb.st_size) != written_)
@@ -132,6 +139,7 @@ void AtomicFile::close(std::optional<uint64_t> expected_bytes, const Verify& ver
 }
 
 void AtomicFile::rename() {
+  DRRLAB_CHECK(!failed_, "AtomicFile::rename after a failure");
   if (!closed_) close();
   std::error_code ec;
   fs::rename(temp_, target_, ec);

@@ -6,6 +6,7 @@
 //     EIO become errors),
 //   - the byte count written equals `expected_bytes` when the caller knows it (a format whose
 //     header states its size passes it),
+//   - fsync succeeded (the bytes are on the disk, not only in the page cache),
 //   - the file's size on disk (fstat) equals the byte count written,
 //   - close() succeeded (network file systems report a full disk there),
 //   - an optional verify(temp) callback, which re-reads the temporary (the Transgraph writer
@@ -58,14 +59,15 @@ class AtomicFile {
   std::vector<char> buffer_;
   size_t buffered_ = 0;
   uint64_t written_ = 0;
-  bool closed_ = false, committed_ = false;
+  bool closed_ = false, committed_ = false, failed_ = false;
 };
 
 // Writes `bytes` as the whole file `target` (text files, CSV, encoded images).
 void write_file_atomically(const std::filesystem::path& target, std::string_view bytes,
                            const std::string& what);
 
-// Fails naming `target` unless its folder exists (checked before any work is done).
+// Fails naming `target` unless its folder exists. Commands call it before any long work (a build,
+// a merge), and AtomicFile again when it opens.
 void check_output_folder(const std::filesystem::path& target);
 
 }  // namespace drrlab

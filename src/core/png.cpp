@@ -41,7 +41,12 @@ Png8 read_png_rgb8(const std::filesystem::path& path) {
   out.width = static_cast<int>(png.width);
   out.height = static_cast<int>(png.height);
   out.channels = 3;
-  out.pixels.resize(PNG_IMAGE_SIZE(png));
+  try {
+    out.pixels.resize(PNG_IMAGE_SIZE(png));
+  } catch (...) {
+    png_image_free(&png);
+    throw;
+  }
   if (!png_image_finish_read(&png, nullptr, out.pixels.data(), 0, nullptr)) {
     png_image_free(&png);
     fail(path.string(), std::string("cannot read PNG: ") + png.message);

@@ -20,8 +20,8 @@ struct Series {
   bool lines = false;                     // connect consecutive drawable points
 };
 
-// Writes a 1100 x 750 RGB PNG via a temporary sibling ending in .png (cv::imwrite picks
-// the codec from the extension) and a rename: the file is whole or absent. Throws
+// Writes a 1100 x 750 RGB PNG (drawn with OpenCV, encoded by libpng, written by
+// core/atomic_file.h): the file is whole or absent. Throws
 // drrlab::Error naming `path` when it cannot be written or a series is malformed.
 void write_plot_png(const std::filesystem::path& path, const std::string& title, const std::string& x_label,
                     const std::string& y_label, const std::vector<Series>& series, bool log_x, bool log_y);

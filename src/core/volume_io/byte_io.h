@@ -178,7 +178,7 @@ std::vector<int64_t> parse_ints(const std::string& ctx, const std::string& key, 
 // ---------------------------------------------------------------------------------------------
 // Byte sinks (writers).
 
-// Every volume file goes through the one checked writer (src/atomic_file.h): whole or absent.
+// Every volume file goes through the one checked writer (core/atomic_file.h): whole or absent.
 struct AtomicOutput : AtomicFile {
   explicit AtomicOutput(const std::filesystem::path& target) : AtomicFile(target, "volume file") {}
   int64_t bytes() const { return static_cast<int64_t>(bytes_written()); }
