@@ -21,13 +21,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// Every file in `dir`, by name.
-std::vector<std::string> files_in(const fs::path& dir) {
-  std::vector<std::string> names;
-  for (const auto& e : fs::directory_iterator(dir)) names.push_back(e.path().filename().string());
-  std::sort(names.begin(), names.end());
-  return names;
-}
+using test::folder_entries;  // sorted names in a folder
 
 template <class F>
 std::string error_of(F f) {
@@ -87,7 +81,7 @@ TEST(AtomicFile, WritesTheWholeFileAndLeavesNoTemporary) {
     out.commit(n);
     EXPECT_EQ(fs::file_size(target), n);
     EXPECT_TRUE(test::read_text(target) == bytes) << n;
-    EXPECT_EQ(files_in(dir), std::vector<std::string>{"out.bin"});
+    EXPECT_EQ(folder_entries(dir), std::vector<std::string>{"out.bin"});
   }
 }
 
@@ -110,7 +104,7 @@ TEST(AtomicFile, AFileSizeLimitPartWayLeavesNoFileAndKeepsTheOldOne) {
   EXPECT_NE(msg.find("File too large"), std::string::npos) << msg;
   EXPECT_EQ(msg.find('\n'), std::string::npos) << msg;
   EXPECT_EQ(test::read_text(target), "the previous file");  // untouched
-  EXPECT_EQ(files_in(dir), std::vector<std::string>{"table.tg"});
+  EXPECT_EQ(folder_entries(dir), std::vector<std::string>{"table.tg"});
   // write_file_atomically, used by every text, CSV and PNG writer, the same way.
   {
     FileSizeLimit limit(4096);
@@ -118,7 +112,7 @@ TEST(AtomicFile, AFileSizeLimitPartWayLeavesNoFileAndKeepsTheOldOne) {
     msg = error_of([&] { write_file_atomically(dir / "a.csv", bytes.substr(0, 100000), "CSV"); });
   }
   EXPECT_NE(msg.find("a.csv: cannot write the CSV"), std::string::npos) << msg;
-  EXPECT_EQ(files_in(dir), std::vector<std::string>{"table.tg"});
+  EXPECT_EQ(folder_entries(dir), std::vector<std::string>{"table.tg"});
 }
 
 TEST(AtomicFile, ACountShortOfTheExpectedSizeIsRefused) {
@@ -129,7 +123,7 @@ TEST(AtomicFile, ACountShortOfTheExpectedSizeIsRefused) {
     out.commit(46023816);
   });
   EXPECT_NE(msg.find("wrote 1000 bytes but the file should have 46023816"), std::string::npos) << msg;
-  EXPECT_TRUE(files_in(dir).empty());
+  EXPECT_TRUE(folder_entries(dir).empty());
 }
 
 TEST(AtomicFile, AFailedReadBackIsRefusedNamingTheTargetNotTheTemporary) {
@@ -150,7 +144,7 @@ TEST(AtomicFile, AFailedReadBackIsRefusedNamingTheTargetNotTheTemporary) {
       std::string::npos)
       << msg;
   EXPECT_EQ(msg.find(seen.filename().string()), std::string::npos) << msg;
-  EXPECT_TRUE(files_in(dir).empty());
+  EXPECT_TRUE(folder_entries(dir).empty());
 }
 
 TEST(AtomicFile, BadTargetsAreRefusedBeforeAnyByte) {
@@ -160,7 +154,7 @@ TEST(AtomicFile, BadTargetsAreRefusedBeforeAnyByte) {
   fs::create_directories(dir / "taken.exr");
   msg = error_of([&] { write_file_atomically(dir / "taken.exr", "abc", "EXR"); });
   EXPECT_NE(msg.find("rename failed"), std::string::npos) << msg;
-  EXPECT_EQ(files_in(dir), std::vector<std::string>{"taken.exr"});
+  EXPECT_EQ(folder_entries(dir), std::vector<std::string>{"taken.exr"});
   EXPECT_TRUE(fs::is_directory(dir / "taken.exr"));
 }
 
@@ -172,7 +166,7 @@ TEST(AtomicFile, AFailedWriterRefusesFurtherUse) {
   EXPECT_FALSE(error_of([&] { out.commit(99); }).empty());  // a short count: failed
   EXPECT_NE(error_of([&] { out.write(pattern(10)); }).find("after close or a failure"), std::string::npos);
   EXPECT_NE(error_of([&] { out.rename(); }).find("after a failure"), std::string::npos);
-  EXPECT_TRUE(files_in(dir).empty());
+  EXPECT_TRUE(folder_entries(dir).empty());
 }
 
 TEST(AtomicFile, AnAbandonedWriterRemovesItsTemporary) {
@@ -181,7 +175,7 @@ TEST(AtomicFile, AnAbandonedWriterRemovesItsTemporary) {
     AtomicFile out(dir / "never.bin", "file");
     out.write(pattern(size_t{3} << 20));
   }
-  EXPECT_TRUE(files_in(dir).empty());
+  EXPECT_TRUE(folder_entries(dir).empty());
 }
 
 }  // namespace

@@ -366,6 +366,33 @@ TEST(Exr, AtomicWriteLeavesOnlyTheFile) {
   EXPECT_EQ(read_exr(path).at(0).name, "b");
 }
 
+// At the sizes users write (a 2048^2 image with U and six derivative channels, ~60 MB): the EXR is
+// encoded in memory (OpenEXR seeks back to fill its offset tables) and written through the
+// checked writer; it reads back bit for bit, and only the file is left.
+TEST(Exr, TensOfMegabytesRoundTripThroughTheCheckedWriter) {
+  const fs::path dir = test::scratch_dir();
+  const int n = 2048;
+  ExrPart part;
+  part.name = "ap";
+  part.image = Image(n, n);
+  uint32_t state = 12345u;
+  for (const char* name : {"U", "dU/dtx", "dU/dty", "dU/dtz", "dU/drx", "dU/dry", "dU/drz"}) {
+    std::vector<double>& c = part.image.add_channel(name);
+    for (double& v : c) {  // float-exact values with noisy low bits: little for ZIP to remove
+      state = state * 1664525u + 1013904223u;
+      v = static_cast<float>(static_cast<double>(state >> 8) * 0x1p-20);
+    }
+  }
+  const fs::path path = dir / "big.exr";
+  write_exr(path, {part});
+  EXPECT_GT(fs::file_size(path), uintmax_t{40} << 20);
+  EXPECT_EQ(folder_entries(dir), std::vector<std::string>{"big.exr"});
+  const auto back = read_exr(path);
+  ASSERT_EQ(back.size(), 1u);
+  for (const std::string& name : part.image.names)
+    EXPECT_TRUE(back[0].image.channel(name) == part.image.channel(name)) << name;
+}
+
 TEST(Exr, LongFileNameStillGetsATemporary) {
   // The temporary's name adds a prefix and suffix; near NAME_MAX it must be shortened.
   const auto dir = scratch_dir();

@@ -198,6 +198,11 @@ Imager ap_imager(int cols, int rows, double spacing_mm, double source_distance_m
   return im;
 }
 
+Imager ap_imager_of_width(const Eigen::Vector3d& iso, int n, double width_mm, double source_distance_mm,
+                          double detector_distance_mm) {
+  return ap_imager(n, n, width_mm / n, source_distance_mm, detector_distance_mm, iso);
+}
+
 std::string read_text(const std::filesystem::path& path) {
   std::ifstream in(path, std::ios::binary);
   std::stringstream ss;

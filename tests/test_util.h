@@ -93,6 +93,9 @@ GradientCheckReport check_pose_derivatives(const Renderer& renderer, const Image
 // isocentre, 1.5 m to the detector) give a magnification of 1.5.
 Imager ap_imager(int cols, int rows, double spacing_mm, double source_distance_mm = 1000.0,
                  double detector_distance_mm = 1500.0, const Eigen::Vector3d& iso = Eigen::Vector3d::Zero());
+// The same by the detector's width: n x n pixels of width_mm / n around `iso`.
+Imager ap_imager_of_width(const Eigen::Vector3d& iso, int n, double width_mm,
+                          double source_distance_mm = 1000.0, double detector_distance_mm = 1500.0);
 
 // An ellipsoid from its centre, semi-axes (mm), density (1/mm) and rotation (deg).
 inline Ellipsoid make(const Eigen::Vector3d& c, const Eigen::Vector3d& semi, double density,

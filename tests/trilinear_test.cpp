@@ -82,12 +82,7 @@ using test::euler_pose;
 using test::quaternion_pose;
 using test::random_rotation;
 
-// test::ap_imager by the detector's width: n x n pixels of width_mm / n, the source
-// `source_mm` before `iso` along +y, the detector `detector_mm` from the source.
-Imager ap_imager(const Vec& iso, int n, double width_mm, double source_mm = 1000.0,
-                 double detector_mm = 1500.0) {
-  return test::ap_imager(n, n, width_mm / n, source_mm, detector_mm, iso);
-}
+using test::ap_imager_of_width;
 
 // ---------------------------------------------------------------------------------
 // The independent reference: a brute-force tent-sum field in long double and 20-point
@@ -384,7 +379,7 @@ TEST(TrilinearDerivatives, MatchRichardsonFiniteDifferencesOnSmoothVolumes) {
                            Vec(u(rng), u(rng), u(rng)) * 4);
     const TrilinearIntegrator tri(v);
     const Vec iso = v.center_ct_mm();
-    const Imager im = ap_imager(iso, 24, 60.0, 300.0, 500.0);
+    const Imager im = ap_imager_of_width(iso, 24, 60.0, 300.0, 500.0);
     const Vec center = iso + Vec(u(rng), u(rng), u(rng)) * 8;
     const Pose euler =
         euler_pose({u(rng) * 3, u(rng) * 3, u(rng) * 3, u(rng) * 20, u(rng) * 20, u(rng) * 20}, center);
@@ -415,7 +410,7 @@ void check_real_ct(const std::filesystem::path& file) {
   apply_attenuation(mu, AttenuationModel::HU, 0.02);
   const TrilinearIntegrator tri(mu);
   const Vec iso = mu.center_ct_mm();
-  const Imager im = ap_imager(iso, 32, 409.6);
+  const Imager im = ap_imager_of_width(iso, 32, 409.6);
   const Pose euler = euler_pose({1, -2, 0.5, 2, -3, 1.5}, iso);
   const Pose quat = quaternion_pose({1, -2, 0.5, 0.99, 0.02, -0.03, 0.015}, iso);
   std::printf("%s, 32x32 AP:\n", file.filename().c_str());
@@ -448,7 +443,7 @@ class TrilinearStiff : public ::testing::Test {
                             Eigen::AngleAxisd(0.3, Vec(1, 2, 3).normalized()).toRotationMatrix())),
         tri_(volume_),
         iso_(volume_.center_ct_mm()),
-        im_(ap_imager(iso_, 16, 50.0, 300.0, 500.0)) {}
+        im_(ap_imager_of_width(iso_, 16, 50.0, 300.0, 500.0)) {}
   Image render(const Pose& pose) const {
     RenderRequest req;
     req.want_L = true;
@@ -603,7 +598,7 @@ TEST(TrilinearStiffRays, AllZeroVolumeGivesZeroChannels) {
   test::FpTrap trap;
   const Volume v = empty_volume({9, 8, 7}, Vec(1.2, 1, 0.8), Vec(-5, -4, -3), Eigen::Matrix3d::Identity());
   const TrilinearIntegrator tri(v);
-  const Imager im = ap_imager(v.center_ct_mm(), 12, 20.0, 200.0, 300.0);
+  const Imager im = ap_imager_of_width(v.center_ct_mm(), 12, 20.0, 200.0, 300.0);
   for (const Pose& pose :
        {euler_pose({1, 2, 3, 10, 20, 30}), quaternion_pose({1, 2, 3, 0.5, 0.5, 0.1, 0.2})}) {
     RenderRequest req;
@@ -711,7 +706,7 @@ TEST(TrilinearIntegrator, ThreadCountDeterminism) {
       random_volume({40, 37, 31}, Vec(1.1, 0.9, 1.3), Vec(-20, -15, -18), random_rotation(rng), rng);
   const TrilinearIntegrator tri(v);
   const FixedStepSampler sampler(v, 0.4);
-  Imager im = ap_imager(Vec(0, 0, 0), 97, 120.0, 800.0, 1200.0);
+  Imager im = ap_imager_of_width(Vec(0, 0, 0), 97, 120.0, 800.0, 1200.0);
   im.rows = 83;
   RenderRequest req;
   req.want_L = true;
@@ -748,7 +743,7 @@ TEST(TrilinearIntegrator, RegisteredWithChannelsInOrder) {
   const auto sampled = make_renderer(scene, data);
   EXPECT_EQ(sampled->method(), "sampled");
   EXPECT_DOUBLE_EQ(dynamic_cast<const FixedStepSampler&>(*sampled).step_mm(), 0.25 * 0.8);
-  const Imager im = ap_imager(data.mu->center_ct_mm(), 4, 4.0, 100.0, 200.0);
+  const Imager im = ap_imager_of_width(data.mu->center_ct_mm(), 4, 4.0, 100.0, 200.0);
   RenderRequest req;
   req.want_L = true;
   req.derivatives = true;
@@ -813,13 +808,13 @@ void check_sampler_convergence(const Volume& v, const Imager& im, const Pose& po
 TEST(FixedStepSampler, ConvergesToTheExactTrilinearIntegral) {
   std::mt19937_64 rng(11);
   const Volume blob = blob_volume({28, 26, 30}, Vec(1.2, 1.0, 1.4), random_rotation(rng));
-  const Imager im = ap_imager(blob.center_ct_mm(), 24, 60.0, 300.0, 500.0);
+  const Imager im = ap_imager_of_width(blob.center_ct_mm(), 24, 60.0, 300.0, 500.0);
   std::printf("fixed-step sampler vs exact trilinear (smooth blob):\n");
   check_sampler_convergence(blob, im, euler_pose({1.5, -2, 1, 7, -11, 5}, blob.center_ct_mm()), "blob");
   const Volume rough =
       random_volume({20, 20, 20}, Vec(1, 1, 1), Vec(-10, -10, -10), random_rotation(rng), rng);
   std::printf("fixed-step sampler vs exact trilinear (random voxels):\n");
-  check_sampler_convergence(rough, ap_imager(rough.center_ct_mm(), 24, 40.0, 300.0, 500.0),
+  check_sampler_convergence(rough, ap_imager_of_width(rough.center_ct_mm(), 24, 40.0, 300.0, 500.0),
                             quaternion_pose({0.5, 1, -1, 0.9, 0.1, 0.3, -0.2}, rough.center_ct_mm()),
                             "random");
 }

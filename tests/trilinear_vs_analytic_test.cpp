@@ -32,11 +32,7 @@ using Vec = Eigen::Vector3d;
 using test::euler_pose;
 using test::quaternion_pose;
 
-// test::ap_imager by the detector's width (as in trilinear_test.cpp).
-Imager ap_imager(const Vec& iso, int n, double width_mm, double source_mm = 1000.0,
-                 double detector_mm = 1500.0) {
-  return test::ap_imager(n, n, width_mm / n, source_mm, detector_mm, iso);
-}
+using test::ap_imager_of_width;
 
 // Impact parameter d of the line through a_ct and b_ct in the unit-sphere frame of `e`
 // (d < 1: the line crosses the ellipsoid; d = 1: tangent), computed here from the
@@ -115,7 +111,7 @@ TEST(TrilinearVsAnalytic, DerivativeImagesOfAVoxelisedEllipsoidConvergeToTheClos
   // 48x48 AP, source 1000 mm before the centre, detector 500 mm behind it (magnification
   // 1.5); 4.5 mm pitch covers +-108 mm on the detector, +-72 mm at the centre, beyond the
   // phantom's silhouette (semi-axes <= 60 mm) at both poses.
-  const Imager im = ap_imager(Vec::Zero(), 48, 216.0, 1000.0, 1500.0);
+  const Imager im = ap_imager_of_width(Vec::Zero(), 48, 216.0, 1000.0, 1500.0);
   const Vec rc(5.0, -3.0, 4.0);
   const std::vector<std::pair<Pose, std::string>> poses{
       {euler_pose({2.0, -3.0, 1.5, 3.0, -4.0, 2.5}, rc), "euler"},

@@ -19,10 +19,13 @@ namespace {
 
 constexpr size_t kBufferBytes = size_t{1} << 20;
 
-// Hidden, unique sibling of `target`. The pid, a per-process counter and a random word make
-// collisions practically impossible; the name is shortened so that a target name near NAME_MAX
-// still has a temporary sibling the file system accepts.
-fs::path temp_sibling(const fs::path& target) {
+std::string errno_text(int e) { return std::strerror(e); }
+
+}  // namespace
+
+// The name is shortened so that a target name near NAME_MAX still has a sibling the file system
+// accepts.
+fs::path temp_path_beside(const fs::path& target) {
   static std::atomic<unsigned> counter{0};
   std::random_device random;
   char unique[64];
@@ -37,10 +40,6 @@ fs::path temp_sibling(const fs::path& target) {
   return (target.has_parent_path() ? target.parent_path() : fs::path()) / name;
 }
 
-std::string errno_text(int e) { return std::strerror(e); }
-
-}  // namespace
-
 void check_output_folder(const fs::path& target) {
   if (!target.has_filename()) fail(target.string(), "cannot write: no file name");
   const fs::path folder = target.has_parent_path() ? target.parent_path() : fs::path(".");
@@ -52,7 +51,7 @@ void check_output_folder(const fs::path& target) {
 
 AtomicFile::AtomicFile(const fs::path& target, std::string what) : target_(target), what_(std::move(what)) {
   check_output_folder(target_);
-  temp_ = temp_sibling(target_);
+  temp_ = temp_path_beside(target_);
   buffer_.resize(kBufferBytes);  // before the file exists: a failed allocation leaves nothing behind
   fd_ = ::open(temp_.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0666);
   if (fd_ < 0)

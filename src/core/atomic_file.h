@@ -66,6 +66,11 @@ class AtomicFile {
 void write_file_atomically(const std::filesystem::path& target, std::string_view bytes,
                            const std::string& what);
 
+// A hidden, unique sibling of `target` (same folder, so a rename cannot cross file systems): the
+// pid, a per-process counter and a random word. AtomicFile's temporary, and other scratch files
+// that belong beside a target (the MetaImage writer's compressed staging).
+std::filesystem::path temp_path_beside(const std::filesystem::path& target);
+
 // Fails naming `target` unless its folder exists. Commands call it before any long work (a build,
 // a merge), and AtomicFile again when it opens.
 void check_output_folder(const std::filesystem::path& target);

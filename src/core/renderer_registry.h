@@ -34,7 +34,8 @@ struct MethodCapabilities {
   enum class Input { kVoxels, kAnalyticPhantom };
   Input input = Input::kVoxels;  // what it renders: a voxel volume, or the phantom's closed form
   bool derivatives = false;      // dU/d(pose) channels (render.derivatives)
-  bool path_length = true;       // channel L (and so attenuation.mu_air_per_mm)
+  bool path_length = true;       // channel L (and so attenuation.mu_air_per_mm); a file-based method may
+                                 // still refuse it for a file built without it (the Transgraph)
   bool float32 = false;          // render.precision "float32"
   // The render field naming a precomputed file the method reads ("transgraph": render.transgraph);
   // empty when it needs none.

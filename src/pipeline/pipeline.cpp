@@ -53,6 +53,10 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
          "is not computed by any renderer); set mu_air_per_mm to 0 or derivatives to false");
   if (scene.render.derivatives && !method->capabilities.derivatives)
     fail(scene.file.string(), "render.derivatives: " + method->no_derivatives_reason);
+  if ((scene.render.wants("L") || scene.mu_air_per_mm != 0.0) && !method->capabilities.path_length)
+    fail(scene.file.string(),
+         std::string(scene.render.wants("L") ? "render.channels \"L\"" : "attenuation.mu_air_per_mm") +
+             ": method \"" + method->name + "\" gives no path length");
   using Input = MethodCapabilities::Input;
   if (method->capabilities.input == Input::kVoxels)
     DRRLAB_CHECK(data.mu.has_value(), "method " + method->name + " without a voxel volume");

@@ -14,6 +14,7 @@
 #include <utility>
 #include <vector>
 
+#include "core/atomic_file.h"
 #include "core/error.h"
 #include "core/volume.h"
 #include "core/volume_io/byte_io.h"
@@ -183,26 +184,7 @@ Volume volume_io::read_metaimage(const fs::path& path, const std::string& ctx) {
   return v;
 }
 
-namespace {
-
-// GCC 12 at -O3 reports a bogus -Wrestrict inside `"." + std::string` here (a known false
-// positive of its string inlining); it did not fire while this shared a file with the readers.
-#if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wrestrict"
-#endif
-// A hidden name in the target's folder (same file system, so rename() is atomic), unique per
-// process and call.
-fs::path temporary_beside(const fs::path& target) {
-  static std::atomic<unsigned> counter{0};
-  return target.parent_path() / ("." + target.filename().string() + ".tmp" + std::to_string(getpid()) + "." +
-                                 std::to_string(counter++));
-}
-#if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
-
-}  // namespace
+namespace {}  // namespace
 
 void write_metaimage(const fs::path& path, const Volume& volume, bool compressed) {
   const std::string ctx = path.string();
@@ -255,7 +237,7 @@ void write_metaimage(const fs::path& path, const Volume& volume, bool compressed
   // CompressedDataSize precedes the data, so the stream is staged in a temporary file (not in
   // memory: the volume is held once) and copied in after the header. It sits beside the target,
   // where the space is needed anyway, and is unlinked at once so nothing can be left behind.
-  const fs::path staging_path = temporary_beside(path);
+  const fs::path staging_path = temp_path_beside(path);
   FilePtr staging(std::fopen(staging_path.c_str(), "w+b"));
   if (!staging) fail(ctx, "cannot create: " + errno_text());
   std::error_code unlink_error;
