@@ -8,7 +8,7 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
-option(DRRLAB_WITH_GL "Build the OpenGL (OSMesa/EGL) cross-check renderer in gl/" OFF)
+option(DRRLAB_WITH_GL "Build the OpenGL (OSMesa/EGL) cross-check renderer in gl/" ON)
 option(DRRLAB_WITH_EMBREE "Build Embree mesh phantoms" OFF)
 option(DRRLAB_BUILD_TESTS "Build the GoogleTest suite" ON)
 set(DRRLAB_DATA_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../shared/data" CACHE PATH

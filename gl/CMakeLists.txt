@@ -1,7 +1,23 @@
-# drrlab::gl: the channel-distributed OpenGL accumulator (a later issue). The option
-# exists now so that builds can already switch it; with it off nothing is built.
-add_library(drrlab_gl INTERFACE)
-add_library(drrlab::gl ALIAS drrlab_gl)
-if(DRRLAB_WITH_GL)
-  message(FATAL_ERROR "DRRLAB_WITH_GL: the OpenGL renderer is not implemented yet; configure with -DDRRLAB_WITH_GL=OFF")
+# drrlab::gl: the OpenGL cross-check (render.method "gl"): 2D-texture slicing into a float32 or the
+# seed's channel-distributed 8-bit accumulator, through OSMesa (llvmpipe) or EGL. Built by default;
+# with DRRLAB_WITH_GL=OFF nothing here is built and "gl" is not registered.
+if(NOT DRRLAB_WITH_GL)
+  add_library(drrlab_gl INTERFACE)
+  add_library(drrlab::gl ALIAS drrlab_gl)
+  return()
 endif()
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(OSMESA REQUIRED IMPORTED_TARGET osmesa)
+pkg_check_modules(EGL REQUIRED IMPORTED_TARGET egl)
+add_library(drrlab_gl STATIC
+  accumulator.cpp
+  context.cpp
+  gl_renderer.cpp
+  methods.cpp
+  settings.cpp
+  slicing.cpp
+)
+add_library(drrlab::gl ALIAS drrlab_gl)
+target_link_libraries(drrlab_gl PUBLIC drrlab::core PkgConfig::OSMESA PkgConfig::EGL PRIVATE drrlab::warnings)
+target_include_directories(drrlab_gl PUBLIC ${PROJECT_SOURCE_DIR})
+target_compile_definitions(drrlab_gl PUBLIC DRRLAB_WITH_GL=1)

@@ -3,7 +3,7 @@ include(GoogleTest)
 # its registration of the render methods is always linked in). The build-folder-specific
 # paths are defined here only, so the tests themselves compile the same in every build folder.
 add_library(drrlab_test_util OBJECT test_util.cpp)
-target_link_libraries(drrlab_test_util PUBLIC drrlab::reference drrlab::core GTest::gtest PRIVATE drrlab::warnings)
+target_link_libraries(drrlab_test_util PUBLIC drrlab::reference drrlab::gl drrlab::core GTest::gtest PRIVATE drrlab::warnings)
 target_compile_definitions(drrlab_test_util PRIVATE
   DRRLAB_DATA_DIR="${DRRLAB_DATA_DIR}"
   DRRLAB_CLI="$<TARGET_FILE:drrlab>")
@@ -77,3 +77,7 @@ drrlab_add_test(transgraph_file quick SLOW *TransgraphShardsLarge.*)
 drrlab_add_test(transgraph_layout quick)
 drrlab_add_test(transgraph_fast quick)
 drrlab_add_test(layers quick)
+drrlab_add_test(accumulator quick)
+if(DRRLAB_WITH_GL)
+  drrlab_add_test(gl quick DATA GlRealCt.*)
+endif()

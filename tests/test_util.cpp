@@ -11,12 +11,19 @@
 #include "core/renderer.h"
 #include "reference/methods.h"
 #include "reference/transgraph/methods.h"
+#ifdef DRRLAB_WITH_GL
+#include "gl/methods.h"
+#endif
 
 namespace drrlab::test {
 
 namespace {
 // Every test executable renders through the registry, as the CLI does (app/main.cpp).
-const bool kMethodsRegistered = (register_reference_methods(), register_transgraph_methods(), true);
+const bool kMethodsRegistered = (register_reference_methods(), register_transgraph_methods(),
+#ifdef DRRLAB_WITH_GL
+                                 register_gl_methods(),
+#endif
+                                 true);
 }  // namespace
 
 std::filesystem::path data_dir() {

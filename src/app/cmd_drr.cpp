@@ -36,6 +36,11 @@ void add_drr_command(CLI::App& app, Common& common) {
     if (r.voxel_steps > 0)
       std::printf(", %.3g voxel steps/s", r.voxel_steps / std::max(r.render_seconds, 1e-12));
     std::printf("; prepare %.3f s\n", r.prepare_seconds);
+    if (r.saturated_pixels > 0)
+      std::fprintf(stderr,
+                   "drrlab: warning: %lld pixels reached the accumulator's ceiling and may be clipped "
+                   "(EXR attribute drrlab.saturated_pixels; see README render.gl)\n",
+                   static_cast<long long>(r.saturated_pixels));
   });
 }
 

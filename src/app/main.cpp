@@ -8,6 +8,9 @@
 #include "core/progress.h"
 #include "drrlab/version.h"
 #include "reference/methods.h"
+#ifdef DRRLAB_WITH_GL
+#include "gl/methods.h"
+#endif
 #include "reference/transgraph/methods.h"
 
 namespace drrlab::cli {
@@ -25,6 +28,9 @@ int main(int argc, char** argv) {
   std::signal(SIGXFSZ, SIG_IGN);
   drrlab::register_reference_methods();  // the render methods (core/renderer_registry.h)
   drrlab::register_transgraph_methods();
+#ifdef DRRLAB_WITH_GL
+  drrlab::register_gl_methods();
+#endif
   CLI::App app{
       "drrlab: golden digitally reconstructed radiographs (DRRs) from CT, and tools to check fast "
       "renderers against them"};

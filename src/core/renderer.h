@@ -30,6 +30,9 @@ struct RenderRequest {
 struct RenderStats {
   std::atomic<int64_t> rays{0};
   std::atomic<int64_t> voxel_steps{0};  // voxel visits of the traversal (0 for analytic)
+  // Pixels whose fixed-point accumulator reached its ceiling, so that their value may be clipped
+  // (the GL method's 8-bit accumulators; 0 elsewhere). Reported, never silent.
+  std::atomic<int64_t> saturated_pixels{0};
 };
 
 class Renderer {

@@ -4,13 +4,14 @@
 // prepares it for a scene. The scene parser (core/scene.cpp) and the pipeline
 // (pipeline/pipeline.cpp) both ask this table; nothing else lists method names. A module adds its
 // methods in its own registration function (reference/methods.cpp: exact, trilinear, sampled,
-// analytic, transgraph; gl/ behind DRRLAB_WITH_GL), which the application calls once at start
-// (app/main.cpp; the tests' test_util.cpp). Adding a method edits only its own module.
+// analytic; reference/transgraph/methods.cpp: transgraph; gl/methods.cpp: gl), which the application calls
+// once at start (app/main.cpp; the tests' test_util.cpp). Adding a method edits only its own module.
 #pragma once
 
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <vector>
@@ -49,6 +50,11 @@ struct RenderMethod {
   // Why render.derivatives is refused (when !capabilities.derivatives), said to the user.
   std::string no_derivatives_reason;
   std::function<std::unique_ptr<Renderer>(const Scene&, const SceneData&)> make;
+  // The method's own settings object under render (render.<settings_field>, e.g. render.gl), checked
+  // strictly by check_settings(value, file) when the scene is parsed and kept in
+  // RenderSpec::method_settings; refused with every other method. Empty: the method has none.
+  std::string settings_field;
+  std::function<void(const nlohmann::json&, const std::string& file)> check_settings;
 };
 
 class RendererRegistry {

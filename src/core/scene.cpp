@@ -190,6 +190,17 @@ void parse_render(const json& j, Scene& scene, const std::string& file) {
     if (!(r.fluence_r0_mm > 0)) ff.error_at("r0_mm", "must be > 0");
     ff.finish();
   }
+  for (const std::string& name : methods.names()) {
+    const RenderMethod* m = methods.find(name);
+    if (m->settings_field.empty()) continue;
+    const json* settings = f.optional(m->settings_field);
+    if (!settings) continue;
+    if (m != method)
+      f.error_at(m->settings_field,
+                 "belongs to method \"" + m->name + "\" (render.method is \"" + r.method + "\")");
+    m->check_settings(*settings, file);
+    r.method_settings = *settings;
+  }
   if (method->capabilities.needs_file_field == "transgraph" && r.transgraph.empty())
     f.error_at("transgraph", "method \"" + r.method + "\" needs render.transgraph (the file to look up)");
   f.finish();

@@ -56,6 +56,9 @@ struct RenderSpec {
   // Transgraph lookup (the only method with a float32 path; reference/transgraph/fast_lookup.h).
   std::string precision = "float64";
   std::filesystem::path transgraph;
+  // render.<field> of the method's own settings (RenderMethod::settings_field, e.g. render.gl),
+  // already checked; null when absent.
+  nlohmann::json method_settings;
   double fluence_f0 = 1.0;
   double fluence_r0_mm = 1000.0;
   bool wants(const std::string& channel) const;

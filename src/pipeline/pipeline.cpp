@@ -146,7 +146,10 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
     for (const auto& imager : scene.imagers) {
       ExrPart part;
       part.name = imager.name;
+      const int64_t saturated_before = stats.saturated_pixels;
       part.image = renderer->render(imager, scene.poses[p], request, &stats);
+      if (const int64_t saturated = stats.saturated_pixels - saturated_before; saturated > 0)
+        part.attributes["drrlab.saturated_pixels"] = std::to_string(saturated);
       if (air) add_air_attenuation(part.image, imager, scene.mu_air_per_mm, !scene.render.wants("L"));
       if (scene.render.wants("fluence"))
         add_fluence_channel(part.image, imager, scene.render.fluence_f0, scene.render.fluence_r0_mm);
@@ -178,6 +181,7 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   }
   bar.done();
   report.rays = stats.rays;
+  report.saturated_pixels = stats.saturated_pixels;
   report.voxel_steps = stats.voxel_steps;
   return report;
 }

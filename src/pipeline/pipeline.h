@@ -40,6 +40,9 @@ struct SceneRenderReport {
   std::vector<std::filesystem::path> written;  // EXR files (then previews)
   double prepare_seconds = 0, render_seconds = 0;
   int64_t rays = 0, voxel_steps = 0;
+  // Pixels whose fixed-point accumulator reached its ceiling (RenderStats::saturated_pixels): their
+  // values may be clipped. Each EXR part with any names its count in drrlab.saturated_pixels.
+  int64_t saturated_pixels = 0;
 };
 
 // The whole `drrlab drr` pipeline: load, prepare, render every pose for every imager,
