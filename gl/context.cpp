@@ -12,10 +12,12 @@
 namespace drrlab::gl {
 
 void GlApi::load(const std::function<void*(const char*)>& get_proc, const std::string& what) {
-#define DRRLAB_GL_LOAD(type, name)                                                          \
-  name = reinterpret_cast<type>(get_proc("gl" #name));                                      \
-  if (!name)                                                                                \
-    throw Error("gl context (" + what + "): the OpenGL entry point gl" #name " is missing " \
+#define DRRLAB_GL_LOAD(type, name)                     \
+  name = reinterpret_cast<type>(get_proc("gl" #name)); \
+  if (!name)                                           \
+    throw Error("gl context (" + what +                \
+                "): the OpenGL entry point gl" #name   \
+                " is missing "                         \
                 "(an OpenGL 3.3 core context is needed)");
   DRRLAB_GL_FUNCTIONS(DRRLAB_GL_LOAD)
 #undef DRRLAB_GL_LOAD
@@ -42,8 +44,8 @@ void GlContext::finish_setup(const std::string& kind) {
   };
   const std::string renderer = str(GL_RENDERER);
   description_ = kind + ": " + renderer + ", OpenGL " + str(GL_VERSION);
-  hardware_ = renderer.find("llvmpipe") == std::string::npos && renderer.find("softpipe") == std::string::npos &&
-              renderer.find("swrast") == std::string::npos;
+  hardware_ = renderer.find("llvmpipe") == std::string::npos &&
+              renderer.find("softpipe") == std::string::npos && renderer.find("swrast") == std::string::npos;
   api_.check("creating the context");
 }
 
@@ -66,7 +68,8 @@ class OsmesaContext final : public GlContext {
                            3,
                            0};
     ctx_ = OSMesaCreateContextAttribs(attribs, nullptr);
-    if (!ctx_) throw Error("gl context (osmesa): OSMesaCreateContextAttribs found no OpenGL 3.3 core profile");
+    if (!ctx_)
+      throw Error("gl context (osmesa): OSMesaCreateContextAttribs found no OpenGL 3.3 core profile");
     make_current();
     api_.load([](const char* name) { return reinterpret_cast<void*>(OSMesaGetProcAddress(name)); }, "osmesa");
     finish_setup("osmesa");

@@ -106,6 +106,13 @@ void main() {
 }
 )";
 
+// A shader or program info log as one line (errors are one line).
+std::string one_line(const char* log) {
+  std::string line(log);
+  std::replace(line.begin(), line.end(), '\n', ' ');
+  return line;
+}
+
 GLuint compile(const GlApi& gl, GLenum type, const char* source, const char* what) {
   const GLuint s = gl.CreateShader(type);
   gl.ShaderSource(s, 1, &source, nullptr);
@@ -115,9 +122,7 @@ GLuint compile(const GlApi& gl, GLenum type, const char* source, const char* wha
   if (!ok) {
     char log[2048] = {0};
     gl.GetShaderInfoLog(s, sizeof log, nullptr, log);
-    std::string line(log);
-    std::replace(line.begin(), line.end(), '\n', ' ');
-    throw Error(std::string("gl: compiling the ") + what + " shader failed: " + line);
+    throw Error(std::string("gl: compiling the ") + what + " shader failed: " + one_line(log));
   }
   return s;
 }
@@ -136,7 +141,7 @@ GLuint link(const GlApi& gl, const char* vertex, const char* fragment, const cha
   if (!ok) {
     char log[2048] = {0};
     gl.GetProgramInfoLog(p, sizeof log, nullptr, log);
-    throw Error(std::string("gl: linking the ") + what + " program failed: " + log);
+    throw Error(std::string("gl: linking the ") + what + " program failed: " + one_line(log));
   }
   return p;
 }
@@ -159,8 +164,8 @@ struct GlRenderer::Gpu {
   GLuint carry_program = 0, vao = 0;
   struct Slice {
     GLuint program = 0;
-    GLint clip, axis, dims, first, spacing, volume, stack_of_pixel, stack, layers, mode, nearest, in_bits, plane0,
-        rects;
+    GLint clip, axis, dims, first, spacing, volume, stack_of_pixel, stack, layers, mode, nearest, in_bits,
+        plane0, rects;
   } slices[2]{};  // [0]: every pixel uses this stack; [1]: with the per-pixel stack test
   struct {
     GLint snapshot, pass, keep_g, keep_b;
@@ -200,34 +205,37 @@ GlRenderer::GlRenderer(const Volume& mu, GlSettings settings) : settings_(std::m
     const auto ab = plane_axes(k);
     const char* axis = "ijk";
     if (dims_[k] > lim.max_array_layers)
-      throw Error("gl: the volume has " + std::to_string(dims_[k]) + " voxels along axis " + axis[k] +
-                  ", more than this context's GL_MAX_ARRAY_TEXTURE_LAYERS = " +
-                  std::to_string(lim.max_array_layers) + " (" + context_->description() +
-                  "); resample the volume or use another method");
+      throw Error(
+          "gl: the volume has " + std::to_string(dims_[k]) + " voxels along axis " + axis[k] +
+          ", more than this context's GL_MAX_ARRAY_TEXTURE_LAYERS = " + std::to_string(lim.max_array_layers) +
+          " (" + context_->description() + "); resample the volume or use another method");
     for (int a : ab)
       if (dims_[a] > lim.max_texture_size)
-        throw Error("gl: the volume has " + std::to_string(dims_[a]) + " voxels along axis " + axis[a] +
-                    ", more than this context's GL_MAX_TEXTURE_SIZE = " + std::to_string(lim.max_texture_size) +
-                    " (" + context_->description() + "); resample the volume or use another method");
+        throw Error(
+            "gl: the volume has " + std::to_string(dims_[a]) + " voxels along axis " + axis[a] +
+            ", more than this context's GL_MAX_TEXTURE_SIZE = " + std::to_string(lim.max_texture_size) +
+            " (" + context_->description() + "); resample the volume or use another method");
   }
 
   gpu_ = std::make_unique<Gpu>();
   Gpu& g = *gpu_;
   auto loc = [&](GLuint p, const char* name) { return gl.GetUniformLocation(p, name); };
   for (int masked = 0; masked < 2; ++masked) {
-    const std::string fragment = std::string("#version 330 core\n#define MASKED ") + (masked ? "1" : "0") + kSliceFragment;
+    const std::string fragment =
+        std::string("#version 330 core\n#define MASKED ") + (masked ? "1" : "0") + kSliceFragment;
     Gpu::Slice& sl = g.slices[masked];
     sl.program = link(gl, kSliceVertex, fragment.c_str(), "slice");
     const GLuint p = sl.program;
     sl.clip = loc(p, "u_clip_from_index"), sl.axis = loc(p, "u_axis"), sl.dims = loc(p, "u_dims");
     sl.first = loc(p, "u_first"), sl.spacing = loc(p, "u_spacing"), sl.volume = loc(p, "u_volume");
-    sl.stack_of_pixel = loc(p, "u_stack_of_pixel"), sl.stack = loc(p, "u_stack"), sl.layers = loc(p, "u_layers");
+    sl.stack_of_pixel = loc(p, "u_stack_of_pixel"), sl.stack = loc(p, "u_stack"),
+    sl.layers = loc(p, "u_layers");
     sl.mode = loc(p, "u_mode"), sl.nearest = loc(p, "u_nearest"), sl.in_bits = loc(p, "u_in_bits");
     sl.plane0 = loc(p, "u_plane0"), sl.rects = loc(p, "u_rects");
   }
   g.carry_program = link(gl, kScreenVertex, kCarryFragment, "carry");
-  g.carry = {loc(g.carry_program, "u_snapshot"), loc(g.carry_program, "u_pass"), loc(g.carry_program, "u_keep_g"),
-             loc(g.carry_program, "u_keep_b")};
+  g.carry = {loc(g.carry_program, "u_snapshot"), loc(g.carry_program, "u_pass"),
+             loc(g.carry_program, "u_keep_g"), loc(g.carry_program, "u_keep_b")};
   gl.GenVertexArrays(1, &g.vao);
 
   // The three stacks.
@@ -369,7 +377,8 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
   const GlLimits& lim = context_->limits();
   Gpu& g = *gpu_;
   const int W = imager.cols, H = imager.rows;
-  const int limit = std::min({lim.max_texture_size, lim.max_renderbuffer_size, lim.max_viewport[0], lim.max_viewport[1]});
+  const int limit =
+      std::min({lim.max_texture_size, lim.max_renderbuffer_size, lim.max_viewport[0], lim.max_viewport[1]});
   if (W > limit || H > limit)
     throw Error("gl: imager \"" + imager.name + "\" has " + std::to_string(W) + " x " + std::to_string(H) +
                 " pixels, more than this context's limit of " + std::to_string(limit) + " per side (" +
@@ -440,7 +449,8 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
     gl.UseProgram(sl->program);
     gl.UniformMatrix4fv(sl->clip, 1, GL_FALSE, clip.data());  // column-major, as Eigen stores it
     gl.Uniform1i(sl->axis, k);
-    gl.Uniform3i(sl->dims, static_cast<GLint>(dims_[0]), static_cast<GLint>(dims_[1]), static_cast<GLint>(dims_[2]));
+    gl.Uniform3i(sl->dims, static_cast<GLint>(dims_[0]), static_cast<GLint>(dims_[1]),
+                 static_cast<GLint>(dims_[2]));
     gl.Uniform1i(sl->volume, 0);
     gl.Uniform1i(sl->stack_of_pixel, 1);
     gl.Uniform1i(sl->stack, k);

@@ -19,9 +19,10 @@ void add_all(RendererRegistry& r) {
   m.settings_field = "gl";
   m.check_settings = [](const nlohmann::json& j, const std::string& file) { gl::parse_gl_settings(j, file); };
   m.make = [](const Scene& scene, const SceneData& data) -> std::unique_ptr<Renderer> {
-    const gl::GlSettings settings = scene.render.method_settings.is_null()
-                                        ? gl::GlSettings{}
-                                        : gl::parse_gl_settings(scene.render.method_settings, scene.file.string());
+    const gl::GlSettings settings =
+        scene.render.method_settings.is_null()
+            ? gl::GlSettings{}
+            : gl::parse_gl_settings(scene.render.method_settings, scene.file.string());
     return std::make_unique<gl::GlRenderer>(*data.mu, settings);
   };
   r.add(std::move(m));

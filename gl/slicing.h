@@ -41,9 +41,9 @@ struct SliceGeometry {
   Eigen::Vector3d source_index = Eigen::Vector3d::Zero();
   double f_mm = 0;  // source to detector plane
   int cols = 0, rows = 0;
-  std::vector<uint8_t> stack;        // per pixel (row-major): the best stack 0..2
-  std::vector<double> mm_per_index;  // per pixel: mm of ray per unit of index along its stack's axis
-  std::vector<double> chord_mm;      // per pixel: length inside the support box (-1, n)^3 (channel L)
+  std::vector<uint8_t> stack;         // per pixel (row-major): the best stack 0..2
+  std::vector<double> mm_per_index;   // per pixel: mm of ray per unit of index along its stack's axis
+  std::vector<double> chord_mm;       // per pixel: length inside the support box (-1, n)^3 (channel L)
   std::vector<double> planes_inside;  // per pixel: index span of the chord along its stack's axis
   std::array<std::array<int, 4>, 3> scissor{};  // per stack: x, y, width, height (width 0: unused)
   std::array<int64_t, 3> pixels_per_stack{0, 0, 0};

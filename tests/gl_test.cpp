@@ -7,8 +7,6 @@
 // differences against the analytic ones, and bad input (context, texture limits, settings).
 // Stiff cases (../shared/stiff-cases.md): a source inside the volume, a detector cutting it, a
 // source in the detector plane, sums at the accumulator's capacity.
-#include "gl/gl_renderer.h"
-
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -18,6 +16,7 @@
 #include "core/error.h"
 #include "core/phantom.h"
 #include "core/scene.h"
+#include "gl/gl_renderer.h"
 #include "pipeline/pipeline.h"
 #include "reference/exact_caster.h"
 #include "reference/trilinear.h"
@@ -28,7 +27,8 @@ namespace {
 
 using Vec = Eigen::Vector3d;
 
-GlSettings osmesa(const std::string& accumulator = "float32", const std::string& feed = "after-interpolation") {
+GlSettings osmesa(const std::string& accumulator = "float32",
+                  const std::string& feed = "after-interpolation") {
   GlSettings s;
   s.context = "osmesa";
   s.accumulator = accumulator;
@@ -71,7 +71,8 @@ TEST(GlProjection, OneVoxelLandsWhereTheExactCasterLightsIt) {
   const GlRenderer gl(v, fine);
   const ExactCaster exact(v);
   const TrilinearIntegrator tri(v);
-  for (const Pose& pose : {test::euler_pose({3, -2, 5, 0, 0, 0}), test::euler_pose({-4, 1, 2, 20, -35, 50})}) {
+  for (const Pose& pose :
+       {test::euler_pose({3, -2, 5, 0, 0, 0}), test::euler_pose({-4, 1, 2, 20, -35, 50})}) {
     Imager im = test::ap_imager(33, 29, 0.9);
     const auto U = gl.render(im, pose, {}).channel("U");
     const auto E = exact.render(im, pose, {}).channel("U");
@@ -104,7 +105,8 @@ struct View {
 std::vector<View> views() {
   std::vector<View> out;
   out.push_back({"ap", test::ap_imager(64, 64, 4.0), test::euler_pose({0, 0, 0, 0, 0, 0})});
-  out.push_back({"oblique non-square odd", test::ap_imager(61, 47, 5.0), test::euler_pose({5, -8, 3, 25, 35, -40})});
+  out.push_back(
+      {"oblique non-square odd", test::ap_imager(61, 47, 5.0), test::euler_pose({5, -8, 3, 25, 35, -40})});
   // Pinhole form (eq. 6.13): principal point off centre, rectangular pixels.
   Mat4 T_w_s = Mat4::Identity();
   T_w_s.block<3, 3>(0, 0) = rotation_euler_deg(-90, 0, 0);
@@ -136,9 +138,10 @@ TEST(GlFloat32, MatchesTheExactTrilinearIntegralInEveryView) {
     const FixedStepSampler sampled(v, step_mm / v.spacing_mm.minCoeff());
     const double e_sampled = rel_rms(sampled.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
     const double e_mid = rel_rms(gl_mid.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
-    std::printf("%-24s U relative RMS vs trilinear: trapezoid %.3e, midpoint %.3e (sampled at the same mean "
-                "step %.2f mm: %.3e)\n",
-                view.name, e, e_mid, step_mm, e_sampled);
+    std::printf(
+        "%-24s U relative RMS vs trilinear: trapezoid %.3e, midpoint %.3e (sampled at the same mean "
+        "step %.2f mm: %.3e)\n",
+        view.name, e, e_mid, step_mm, e_sampled);
     // Both rules are second order along the ray; for a smooth integrand the trapezoid's error constant is
     // twice the midpoint's (the sampler is a midpoint rule).
     EXPECT_LT(e_mid, 1.5 * e_sampled + 1e-4) << view.name;
@@ -146,7 +149,8 @@ TEST(GlFloat32, MatchesTheExactTrilinearIntegralInEveryView) {
     // L is the chord through the same support box.
     const auto& La = a.channel("L");
     const auto& Lb = b.channel("L");
-    for (size_t p = 0; p < La.size(); ++p) ASSERT_NEAR(La[p], Lb[p], 1e-9 * std::max(1.0, Lb[p])) << view.name;
+    for (size_t p = 0; p < La.size(); ++p)
+      ASSERT_NEAR(La[p], Lb[p], 1e-9 * std::max(1.0, Lb[p])) << view.name;
   }
 }
 
@@ -195,8 +199,11 @@ TEST(GlFloat32, StiffGeometries) {
   // Source in the detector plane: no projection exists; refused naming the imager.
   Imager flat = test::ap_imager(8, 8, 1.0);
   flat.source_w_mm = flat.center_w_mm + Vec(300, 0, 0);
-  test::expect_error([&] { gl.render(flat, test::euler_pose({0, 0, 0, 0, 0, 0}), {}); },
-                     {"imager \"ap\"", "source lies in the detector plane"});
+  test::expect_error(
+      [&] {
+        gl.render(flat, test::euler_pose({0, 0, 0, 0, 0, 0}), {});
+      },
+      {"imager \"ap\"", "source lies in the detector plane"});
 }
 
 TEST(GlStacks, BestStackChangesAcrossAWideDetectorWithASmallSeam) {
@@ -221,11 +228,13 @@ TEST(GlStacks, BestStackChangesAcrossAWideDetectorWithASmallSeam) {
       const size_t p = static_cast<size_t>(r) * im.cols + c;
       const double e = std::abs(U[p] - T[p]);
       peak = std::max(peak, T[p]);
-      if (g.stack[p] != g.stack[p + 1]) seam = std::max(seam, e), ++n_seam;
-      else other = std::max(other, e), ++n_other;
+      if (g.stack[p] != g.stack[p + 1])
+        seam = std::max(seam, e), ++n_seam;
+      else
+        other = std::max(other, e), ++n_other;
     }
-  std::printf("seam pixels %lld: max |error| %.3e; elsewhere %.3e (peak U %.3f)\n", static_cast<long long>(n_seam),
-              seam, other, peak);
+  std::printf("seam pixels %lld: max |error| %.3e; elsewhere %.3e (peak U %.3f)\n",
+              static_cast<long long>(n_seam), seam, other, peak);
   EXPECT_GT(n_seam, 0);
   EXPECT_LT(seam, 2e-2 * peak);
 }
@@ -248,7 +257,8 @@ PlaneStack plane_stack(const std::vector<uint8_t>& codes) {
   const int64_t n = static_cast<int64_t>(codes.size());
   std::vector<float> data(static_cast<size_t>(16 * 16 * n));
   for (int64_t k = 0; k < n; ++k)
-    for (int i = 0; i < 256; ++i) data[static_cast<size_t>(k * 256 + i)] = static_cast<float>(codes[k]) / 255.0f;
+    for (int i = 0; i < 256; ++i)
+      data[static_cast<size_t>(k * 256 + i)] = static_cast<float>(codes[k]) / 255.0f;
   s.volume = volume_of({16, 16, n}, Vec(1, 1, 1), data);
   Imager im;
   im.name = "z";
@@ -283,8 +293,9 @@ uint64_t check_against_model(const std::vector<uint8_t>& codes, GlSettings setti
       break;
     }
   }
-  EXPECT_EQ(raw.carries,
-            settings.carry_every_override < 0 ? 0 : gl.scheme()->carries_for(static_cast<int64_t>(codes.size())));
+  EXPECT_EQ(raw.carries, settings.carry_every_override < 0
+                             ? 0
+                             : gl.scheme()->carries_for(static_cast<int64_t>(codes.size())));
   return model.recover();
 }
 
@@ -302,7 +313,8 @@ TEST(GlAccumulator, BitExactAtEachLimitAndOnePastIt) {
                     s.first_carry_after + s.carry_every + 1}) {
         if (static_cast<uint64_t>(n) * 255 > s.capacity()) continue;  // 2-3-3 holds 64 top codes
         const std::vector<uint8_t> codes(static_cast<size_t>(n), 255);
-        EXPECT_EQ(check_against_model(codes, osmesa(name, feed), 0), sum_of(codes)) << name << " " << feed << " n " << n;
+        EXPECT_EQ(check_against_model(codes, osmesa(name, feed), 0), sum_of(codes))
+            << name << " " << feed << " n " << n;
       }
     }
 }
@@ -376,8 +388,8 @@ TEST(GlAccumulator, EightBitUWithinTheQuantisationBoundOfFloat32) {
         inside += std::abs(U[p] - Uf[p]) <= bound;
       }
       const double share = static_cast<double>(inside) / static_cast<double>(U.size());
-      std::printf("%s %s: %.4f %% of pixels within the quantisation bound, U rel RMS %.3e\n", name.c_str(), feed,
-                  100 * share, rel_rms(U, Uf));
+      std::printf("%s %s: %.4f %% of pixels within the quantisation bound, U rel RMS %.3e\n", name.c_str(),
+                  feed, 100 * share, rel_rms(U, Uf));
       EXPECT_GE(share, 0.999) << name << " " << feed;
     }
   }
@@ -455,12 +467,17 @@ TEST(GlBadInput, ImagerBeyondTheFramebufferLimitIsRefused) {
   const Volume& v = phantom_volume();
   const GlRenderer gl(v, osmesa());
   Imager im = test::ap_imager(40000, 4, 1.0);
-  test::expect_error([&] { gl.render(im, test::euler_pose({0, 0, 0, 0, 0, 0}), {}); }, {"imager \"ap\"", "40000"});
+  test::expect_error(
+      [&] {
+        gl.render(im, test::euler_pose({0, 0, 0, 0, 0, 0}), {});
+      },
+      {"imager \"ap\"", "40000"});
 }
 
 TEST(GlBadInput, SettingsAreCheckedStrictly) {
   nlohmann::json scene = default_scene_json();
-  scene["volume"] = {{"phantom", "shepp-logan"}, {"voxels", {16, 16, 16}},
+  scene["volume"] = {{"phantom", "shepp-logan"},
+                     {"voxels", {16, 16, 16}},
                      {"extent", {{-100, -100, -100}, {100, 100, 100}}}};
   scene["render"] = {{"method", "gl"}, {"gl", {{"acumulator", "0-4-4"}}}};
   test::expect_error([&] { parse_scene(scene, "s.json"); }, {"s.json", "render.gl", "acumulator"});
@@ -470,8 +487,9 @@ TEST(GlBadInput, SettingsAreCheckedStrictly) {
   test::expect_error([&] { parse_scene(scene, "s.json"); }, {"render.gl.accumulator", "0-4-5"});
   scene["render"] = {{"method", "gl"}, {"gl", {{"feed", "before-interpolation"}}}};
   test::expect_error([&] { parse_scene(scene, "s.json"); }, {"render.gl.feed", "8-bit"});
-  scene["render"] = {{"method", "gl"},
-                     {"gl", {{"accumulator", "0-4-4"}, {"feed", "before-interpolation"}, {"filter", "linear"}}}};
+  scene["render"] = {
+      {"method", "gl"},
+      {"gl", {{"accumulator", "0-4-4"}, {"feed", "before-interpolation"}, {"filter", "linear"}}}};
   test::expect_error([&] { parse_scene(scene, "s.json"); }, {"render.gl.filter", "fig. 5.9"});
   scene["render"] = {{"method", "gl"}, {"gl", {{"slices_per_voxel", 3}}}};
   test::expect_error([&] { parse_scene(scene, "s.json"); }, {"render.gl.slices_per_voxel"});
@@ -487,14 +505,16 @@ TEST(GlCli, ContextFailureIsOneLineExitOneAndNoFile) {
   std::filesystem::remove_all(dir);
   std::filesystem::create_directories(dir);
   nlohmann::json scene = default_scene_json();
-  scene["volume"] = {{"phantom", "shepp-logan"}, {"voxels", {16, 16, 16}},
+  scene["volume"] = {{"phantom", "shepp-logan"},
+                     {"voxels", {16, 16, 16}},
                      {"extent", {{-100, -100, -100}, {100, 100, 100}}}};
   scene["render"] = {{"method", "gl"}, {"gl", {{"context", "egl"}}}};
   scene["output"] = {{"path", (dir / "out.exr").string()}};
   test::write_text(dir / "s.json", scene.dump());
   // No EGL vendor library: the EGL context cannot be created.
-  const auto r = test::run_shell("__EGL_VENDOR_LIBRARY_FILENAMES=/nonexistent.json " + test::cli_path().string() +
-                                 " drr " + (dir / "s.json").string() + " -q 2>&1");
+  const auto r =
+      test::run_shell("__EGL_VENDOR_LIBRARY_FILENAMES=/nonexistent.json " + test::cli_path().string() +
+                      " drr " + (dir / "s.json").string() + " -q 2>&1");
   EXPECT_EQ(r.exit_code, 1) << r.output;
   EXPECT_NE(r.output.find("gl context (egl)"), std::string::npos) << r.output;
   EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << r.output;
@@ -515,7 +535,8 @@ TEST(GlRealCt, PelvisFloat32WithinOnePerMilleOfTrilinear) {
   GlSettings settings = osmesa();
   const GlRenderer gl(*data.mu, settings);
   const TrilinearIntegrator tri(*data.mu);
-  for (const Pose& pose : {scene.poses[0], test::euler_pose({3, -4, 2, 4, -6, 8}, scene.poses[0].center_w_mm)}) {
+  for (const Pose& pose :
+       {scene.poses[0], test::euler_pose({3, -4, 2, 4, -6, 8}, scene.poses[0].center_w_mm)}) {
     const double e = rel_rms(gl.render(scene.imagers[0], pose, {}).channel("U"),
                              tri.render(scene.imagers[0], pose, {}).channel("U"));
     std::printf("pelvis: U relative RMS vs trilinear %.3e\n", e);

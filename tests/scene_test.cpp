@@ -598,7 +598,8 @@ TEST(SceneStrictness, EulerPoseWithSevenValues) {
 }
 
 TEST(SceneStrictness, UnknownMethod) {
-  expect_scene_error(with(example(), "/render/method", "opengl"), {"render.method", "unknown method", "opengl"});
+  expect_scene_error(with(example(), "/render/method", "opengl"),
+                     {"render.method", "unknown method", "opengl"});
   expect_scene_error(with(example(), "/render/method", "Exact"), {"render.method", "unknown method"});
   // transgraph needs its file.
   expect_scene_error(with(example(), "/render/method", "transgraph"), {"render.transgraph"});

@@ -56,8 +56,8 @@ Imager resized(Imager im, int n) {
 
 std::vector<GlSettings> modes(const GlBenchOptions& o) {
   std::vector<GlSettings> out;
-  auto add = [&](const std::string& acc, const std::string& feed, const std::string& filter, const std::string& rule,
-                 int s) {
+  auto add = [&](const std::string& acc, const std::string& feed, const std::string& filter,
+                 const std::string& rule, int s) {
     GlSettings g;
     g.context = o.context;
     g.accumulator = acc;
@@ -125,7 +125,8 @@ std::vector<Case> load_cases(const GlBenchOptions& o) {
   if (std::find(o.cases.begin(), o.cases.end(), "golden") != o.cases.end()) {
     for (const char* name : {"ellipsoids_exact_euler", "ellipsoids_trilinear_derivatives_euler"}) {
       const fs::path file = fs::path(o.golden) / (std::string(name) + ".json");
-      if (!fs::exists(file)) fail(file.string(), "golden scene not found (run from the source folder or give --golden)");
+      if (!fs::exists(file))
+        fail(file.string(), "golden scene not found (run from the source folder or give --golden)");
       const Scene scene = read_scene_file(file);
       SceneData d = load_scene_data(scene);
       if (!d.mu) continue;
@@ -164,7 +165,8 @@ double share_within_bound(const GlRenderer& g, const gl::RawRender& raw, const s
   return static_cast<double>(in) / static_cast<double>(U.size());
 }
 
-void error_map_png(const fs::path& path, const std::vector<double>& a, const std::vector<double>& ref, int n) {
+void error_map_png(const fs::path& path, const std::vector<double>& a, const std::vector<double>& ref,
+                   int n) {
   std::vector<double> d(a.size());
   double top = 0;
   for (size_t i = 0; i < a.size(); ++i) d[i] = std::abs(a[i] - ref[i]), top = std::max(top, d[i]);
@@ -229,13 +231,17 @@ void run_gl_bench(const GlBenchOptions& o) {
     for (int n : o.sizes) {
       const Imager im = resized(c.imager, n);
       Image img;
-      const double t_exact = time_per_call(std::max(1, o.repeat / 2), [&] { exact.render_into(im, c.pose, {}, img); });
+      const double t_exact =
+          time_per_call(std::max(1, o.repeat / 2), [&] { exact.render_into(im, c.pose, {}, img); });
       ref_exact[n] = img.channel("U");
-      const double t_tri = time_per_call(std::max(1, o.repeat / 2), [&] { tri.render_into(im, c.pose, {}, img); });
+      const double t_tri =
+          time_per_call(std::max(1, o.repeat / 2), [&] { tri.render_into(im, c.pose, {}, img); });
       ref_tri[n] = img.channel("U");
       double t_tg = NAN;
       if (tg) t_tg = time_per_call(o.repeat, [&] { tg->render_into(im, c.pose, {}, img); });
-      for (auto [name, t] : {std::pair<const char*, double>{"exact", t_exact}, {"trilinear", t_tri}, {"transgraph-float32", t_tg}}) {
+      for (auto [name, t] : {std::pair<const char*, double>{"exact", t_exact},
+                             {"trilinear", t_tri},
+                             {"transgraph-float32", t_tg}}) {
         if (!std::isfinite(t)) continue;
         peer_csv.cell(c.name).cell(n).cell(name).number(1e3 * t).end_row();
         peers.push_back(c.name + "  " + std::to_string(n) + "^2  " + name + "  " +
@@ -250,7 +256,8 @@ void run_gl_bench(const GlBenchOptions& o) {
       for (int n : o.sizes) {
         const Imager im = resized(c.imager, n);
         Row r;
-        r.ct = c.name, r.mode = s.describe(), r.accumulator = s.accumulator, r.feed = s.eight_bit() ? s.feed : "-";
+        r.ct = c.name, r.mode = s.describe(), r.accumulator = s.accumulator,
+        r.feed = s.eight_bit() ? s.feed : "-";
         r.filter = s.filter, r.rule = s.rule, r.spv = s.slices_per_voxel, r.size = n;
         Image img;
         RenderStats stats;
@@ -259,7 +266,8 @@ void run_gl_bench(const GlBenchOptions& o) {
         r.vs_exact = errors(U, ref_exact[n]);
         r.vs_tri = errors(U, ref_tri[n]);
         r.clamped = g.clamped_voxels();
-        const std::string key = s.filter + s.rule + std::to_string(s.slices_per_voxel) + "/" + std::to_string(n);
+        const std::string key =
+            s.filter + s.rule + std::to_string(s.slices_per_voxel) + "/" + std::to_string(n);
         if (!s.eight_bit()) {
           twins[key] = U;
         } else {
@@ -274,10 +282,11 @@ void run_gl_bench(const GlBenchOptions& o) {
           error_map_png(out / file, U, ref_tri[n], n);
           written.push_back((out / file).string());
         }
-        std::printf("  %-46s %4d^2 %8.2f ms  vs trilinear rms %.2e max %.2e  vs exact rms %.2e", r.mode.c_str(), n,
-                    r.ms, r.vs_tri.rms, r.vs_tri.max, r.vs_exact.rms);
+        std::printf("  %-46s %4d^2 %8.2f ms  vs trilinear rms %.2e max %.2e  vs exact rms %.2e",
+                    r.mode.c_str(), n, r.ms, r.vs_tri.rms, r.vs_tri.max, r.vs_exact.rms);
         if (s.eight_bit())
-          std::printf("  in bound %.4f%%  saturated %lld", 100 * r.within_bound, static_cast<long long>(r.saturated));
+          std::printf("  in bound %.4f%%  saturated %lld", 100 * r.within_bound,
+                      static_cast<long long>(r.saturated));
         std::printf("\n");
         rows.push_back(r);
       }
@@ -303,12 +312,29 @@ void run_gl_bench(const GlBenchOptions& o) {
 
   // CSV and plots.
   bench::Csv csv(
-      "ct,mode,accumulator,feed,filter,rule,slices_per_voxel,size,ms_per_drr,rel_rms_vs_trilinear,rel_max_vs_trilinear,"
-      "rel_rms_vs_exact,rel_max_vs_exact,share_within_quantisation_bound,saturated_pixels,clamped_voxels,carries");
+      "ct,mode,accumulator,feed,filter,rule,slices_per_voxel,size,ms_per_drr,rel_rms_vs_trilinear,rel_max_vs_"
+      "trilinear,"
+      "rel_rms_vs_exact,rel_max_vs_exact,share_within_quantisation_bound,saturated_pixels,clamped_voxels,"
+      "carries");
   for (const Row& r : rows)
-    csv.cell(r.ct).cell(r.mode).cell(r.accumulator).cell(r.feed).cell(r.filter).cell(r.rule).cell(r.spv).cell(r.size)
-        .number(r.ms).number(r.vs_tri.rms).number(r.vs_tri.max).number(r.vs_exact.rms).number(r.vs_exact.max)
-        .number(r.within_bound).cell(r.saturated).cell(r.clamped).cell(r.carries).end_row();
+    csv.cell(r.ct)
+        .cell(r.mode)
+        .cell(r.accumulator)
+        .cell(r.feed)
+        .cell(r.filter)
+        .cell(r.rule)
+        .cell(r.spv)
+        .cell(r.size)
+        .number(r.ms)
+        .number(r.vs_tri.rms)
+        .number(r.vs_tri.max)
+        .number(r.vs_exact.rms)
+        .number(r.vs_exact.max)
+        .number(r.within_bound)
+        .cell(r.saturated)
+        .cell(r.clamped)
+        .cell(r.carries)
+        .end_row();
   csv.write(out / "bench_gl.csv");
   peer_csv.write(out / "bench_gl_peers.csv");
   written.push_back((out / "bench_gl.csv").string());
@@ -318,7 +344,8 @@ void run_gl_bench(const GlBenchOptions& o) {
       std::map<std::string, Series> series;
       for (const Row& r : rows) {
         if (r.ct != c.name || r.size != n) continue;
-        const std::string family = r.accumulator + (r.accumulator == "float32" ? " " + r.filter + " " + r.rule : " " + r.feed);
+        const std::string family =
+            r.accumulator + (r.accumulator == "float32" ? " " + r.filter + " " + r.rule : " " + r.feed);
         Series& s = series[family];
         s.label = family;
         s.lines = true;
@@ -329,14 +356,16 @@ void run_gl_bench(const GlBenchOptions& o) {
       std::vector<Series> list;
       for (auto& [k, s] : series) list.push_back(s);
       const fs::path png = out / ("bench_gl_" + c.name + "_" + std::to_string(n) + "_error_vs_time.png");
-      write_plot_png(png, "gl: U error vs time per DRR, " + c.name + " " + std::to_string(n) + "^2 (" + o.context + ")",
-                     "time per DRR (ms)", "U relative RMS vs trilinear", list, true, true);
+      write_plot_png(
+          png, "gl: U error vs time per DRR, " + c.name + " " + std::to_string(n) + "^2 (" + o.context + ")",
+          "time per DRR (ms)", "U relative RMS vs trilinear", list, true, true);
       written.push_back(png.string());
     }
   std::printf("\npeers in the same run:\n");
   for (const auto& p : peers) std::printf("  %s\n", p.c_str());
-  std::printf("\nwrote %zu files in %s (bench_gl.csv, bench_gl_peers.csv, plots, error maps, fig. 5.9/5.10)\n",
-              written.size(), o.out.c_str());
+  std::printf(
+      "\nwrote %zu files in %s (bench_gl.csv, bench_gl_peers.csv, plots, error maps, fig. 5.9/5.10)\n",
+      written.size(), o.out.c_str());
 }
 
 // Derivative images by central differences (seed 4.4.1) against the analytic trilinear ones, by step.
@@ -351,7 +380,9 @@ void run_gl_derivative_bench(const DerivOptions& o) {
   go.data = o.data;
   go.cases = {"pelvis", "chest"};
   std::vector<Case> cases = load_cases(go);
-  bench::Csv csv("ct,accumulator,slices_per_voxel,translation_step_mm,rotation_step_deg,worst_rel_rms,tx,ty,tz,rx,ry,rz");
+  bench::Csv csv(
+      "ct,accumulator,slices_per_voxel,translation_step_mm,rotation_step_deg,worst_rel_rms,tx,ty,tz,rx,ry,"
+      "rz");
   std::vector<Series> plot;
   for (Case& c : cases) {
     const TrilinearIntegrator tri(c.mu);
@@ -387,15 +418,16 @@ void run_gl_derivative_bench(const DerivOptions& o) {
           s.x.push_back(h);
           s.y.push_back(worst);
           s.point_labels.push_back("");
-          std::printf("%-24s %-8s x%d  step %.3g mm / %.3g deg: worst dU relative RMS %.3e\n", c.name.c_str(), acc, spv, h,
-                      h / 2, worst);
+          std::printf("%-24s %-8s x%d  step %.3g mm / %.3g deg: worst dU relative RMS %.3e\n", c.name.c_str(),
+                      acc, spv, h, h / 2, worst);
         }
         plot.push_back(s);
       }
   }
   csv.write(fs::path(o.out) / "bench_gl_derivatives.csv");
   write_plot_png(fs::path(o.out) / "bench_gl_derivatives_vs_step.png",
-                 "gl: central-difference derivative images vs analytic trilinear", "translation step (mm; rotation step = half, deg)",
+                 "gl: central-difference derivative images vs analytic trilinear",
+                 "translation step (mm; rotation step = half, deg)",
                  "worst relative RMS over the 6 parameters", plot, true, true);
   std::printf("wrote %s/bench_gl_derivatives.csv and bench_gl_derivatives_vs_step.png\n", o.out.c_str());
 }
@@ -406,25 +438,32 @@ void add_bench_gl_command(CLI::App* bench, Common& common) {
   auto opt = std::make_shared<GlBenchOptions>();
   auto* cmd = bench->add_subcommand(
       "gl", "OpenGL slicing renderer: error vs time for every accumulator, feed, rule and slices per voxel");
-  cmd->add_option("--data", opt->data, "folder with the shared CTs (default $DRRLAB_DATA_DIR, else ../shared/data)");
+  cmd->add_option("--data", opt->data,
+                  "folder with the shared CTs (default $DRRLAB_DATA_DIR, else ../shared/data)");
   cmd->add_option("--golden", opt->golden, "folder of the golden scenes")->capture_default_str();
   cmd->add_option("--cases", opt->cases, "pelvis, chest, golden")->delimiter(',')->capture_default_str();
   cmd->add_option("--sizes", opt->sizes, "detector sizes N (N x N)")->delimiter(',')->capture_default_str();
-  cmd->add_option("--repeat", opt->repeat, "timed renders per setting (median)")->check(CLI::Range(1, 100))->capture_default_str();
+  cmd->add_option("--repeat", opt->repeat, "timed renders per setting (median)")
+      ->check(CLI::Range(1, 100))
+      ->capture_default_str();
   cmd->add_option("--context", opt->context, "osmesa, egl or auto")->capture_default_str();
-  cmd->add_option("--transgraph", opt->transgraphs, "TAG=FILE: time the Transgraph float32 lookup of FILE for case TAG");
+  cmd->add_option("--transgraph", opt->transgraphs,
+                  "TAG=FILE: time the Transgraph float32 lookup of FILE for case TAG");
   cmd->add_flag("--quick", opt->quick, "float32 and 0-4-4 at 1 slice per voxel only");
   cmd->add_option("--out", opt->out, "output folder")->capture_default_str();
-  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")->check(CLI::Range(0, 4096));
+  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")
+      ->check(CLI::Range(0, 4096));
   cmd->add_flag("--quiet,-q", common.quiet, "no progress bar");
-  cmd->footer("Writes OUT/bench_gl.csv, OUT/bench_gl_peers.csv, OUT/bench_gl_*_error_vs_time.png, error maps and the "
-              "fig. 5.9 / 5.10 artifacts.");
+  cmd->footer(
+      "Writes OUT/bench_gl.csv, OUT/bench_gl_peers.csv, OUT/bench_gl_*_error_vs_time.png, error maps and the "
+      "fig. 5.9 / 5.10 artifacts.");
   cmd->callback([opt, &common] {
     const auto guard = apply_common(common);
     run_gl_bench(*opt);
   });
   auto dopt = std::make_shared<DerivOptions>();
-  auto* d = bench->add_subcommand("gl-derivatives", "OpenGL derivative images by central differences: error vs step");
+  auto* d = bench->add_subcommand("gl-derivatives",
+                                  "OpenGL derivative images by central differences: error vs step");
   d->add_option("--data", dopt->data, "folder with the shared CTs");
   d->add_option("--size", dopt->size, "detector N")->capture_default_str();
   d->add_option("--context", dopt->context, "osmesa, egl or auto")->capture_default_str();
