@@ -25,6 +25,8 @@ void GlApi::load(const std::function<void*(const char*)>& get_proc, const std::s
 
 void GlApi::check(const std::string& what) const {
   const GLenum e = GetError();
+  for (int n = 0; n < 16 && GetError() != GL_NO_ERROR; ++n) {
+  }  // drain the other flags, so that they are not blamed on a later call
   if (e != GL_NO_ERROR) {
     char hex[16];
     std::snprintf(hex, sizeof hex, "0x%04x", e);
@@ -75,7 +77,12 @@ class OsmesaContext final : public GlContext {
     finish_setup("osmesa");
   }
   ~OsmesaContext() override {
-    if (ctx_) OSMesaDestroyContext(ctx_);
+    if (!ctx_) return;
+    if (OSMesaGetCurrentContext() == ctx_) OSMesaMakeCurrent(nullptr, nullptr, 0, 0, 0);
+    OSMesaDestroyContext(ctx_);
+  }
+  void release() override {
+    if (OSMesaGetCurrentContext() == ctx_) OSMesaMakeCurrent(nullptr, nullptr, 0, 0, 0);
   }
   void make_current() override {
     if (OSMesaGetCurrentContext() == ctx_) return;
@@ -129,7 +136,6 @@ class EglContext final : public GlContext {
       }
       if (!eglBindAPI(EGL_OPENGL_API)) {
         why = "eglBindAPI(EGL_OPENGL_API) failed (" + egl_error_text() + ")";
-        eglTerminate(display_);
         display_ = EGL_NO_DISPLAY;
         continue;
       }
@@ -148,23 +154,33 @@ class EglContext final : public GlContext {
                                   context_attribs);
       if (context_ == EGL_NO_CONTEXT) {
         why = "eglCreateContext (OpenGL 3.3 core) failed (" + egl_error_text() + ")";
-        eglTerminate(display_);
         display_ = EGL_NO_DISPLAY;
         continue;
       }
       break;
     }
     if (context_ == EGL_NO_CONTEXT) throw Error("gl context (egl): " + why);
-    make_current();
-    api_.load([](const char* name) { return reinterpret_cast<void*>(eglGetProcAddress(name)); }, "egl");
-    finish_setup("egl");
-  }
-  ~EglContext() override {
-    if (display_ != EGL_NO_DISPLAY) {
-      eglMakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT);
-      if (context_ != EGL_NO_CONTEXT) eglDestroyContext(display_, context_);
-      eglTerminate(display_);
+    try {
+      make_current();
+      api_.load([](const char* name) { return reinterpret_cast<void*>(eglGetProcAddress(name)); }, "egl");
+      finish_setup("egl");
+    } catch (...) {
+      destroy();
+      throw;
     }
+  }
+  // The display is not terminated: eglGetPlatformDisplayEXT returns one display per device, shared
+  // by every context on it, and eglTerminate is not reference-counted.
+  ~EglContext() override { destroy(); }
+  void release() override {
+    if (eglGetCurrentContext() == context_)
+      eglMakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT);
+  }
+  void destroy() {
+    if (display_ == EGL_NO_DISPLAY || context_ == EGL_NO_CONTEXT) return;
+    release();
+    eglDestroyContext(display_, context_);
+    context_ = EGL_NO_CONTEXT;
   }
   void make_current() override {
     if (eglGetCurrentContext() == context_) return;

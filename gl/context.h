@@ -27,8 +27,9 @@ class GlContext {
   // request: "osmesa", "egl" or "auto". Throws drrlab::Error "gl context (<api>): <why>".
   static std::unique_ptr<GlContext> create(const std::string& request);
   virtual ~GlContext() = default;
-  // Binds the context to the calling thread.
+  // Binds the context to the calling thread; release() unbinds it (so another thread may bind it).
   virtual void make_current() = 0;
+  virtual void release() = 0;
   const GlApi& api() const { return api_; }
   const GlLimits& limits() const { return limits_; }
   // "osmesa" or "egl".

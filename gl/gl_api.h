@@ -64,6 +64,7 @@ namespace drrlab::gl {
   X(PFNGLUNIFORM1IPROC, Uniform1i)                           \
   X(PFNGLUNIFORM1FPROC, Uniform1f)                           \
   X(PFNGLUNIFORM2FPROC, Uniform2f)                           \
+  X(PFNGLUNIFORM4FPROC, Uniform4f)                           \
   X(PFNGLUNIFORM3IPROC, Uniform3i)                           \
   X(PFNGLUNIFORM2IPROC, Uniform2i)                           \
   X(PFNGLUNIFORMMATRIX4FVPROC, UniformMatrix4fv)             \

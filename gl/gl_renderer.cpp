@@ -18,6 +18,8 @@ uniform float u_first;
 uniform float u_spacing;
 uniform int u_plane0;
 uniform sampler2D u_rects;
+uniform vec4 u_eye_z;
+uniform vec2 u_z_range;
 out vec2 v_uv;
 flat out float v_z;
 void main() {
@@ -34,49 +36,58 @@ void main() {
   x[ia] = ab.x;
   x[ib] = ab.y;
   gl_Position = u_clip_from_index * vec4(x, 1.0);
+  float ze = dot(u_eye_z, vec4(x, 1.0));
+  gl_ClipDistance[0] = ze - u_z_range.x;  // beyond the source
+  gl_ClipDistance[1] = u_z_range.y - ze;  // before the detector
   v_uv = (ab + 0.5) / vec2(na, nb);
   v_z = z;
 }
 )";
 
-// u_mode: 0 float sum, 1 8-bit after-interpolation (split in the shader), 2 8-bit before-interpolation
-// (the texture holds the distributed colours).
+// Compiled once per renderer with its settings as #defines, so that the shader holds no branch that
+// llvmpipe (which runs both sides of a branch under a mask) would pay for:
+//   MODE      0 float sum; 1 8-bit after-interpolation (split in the shader); 2 8-bit before-interpolation
+//             (the texture holds the distributed colours)
+//   SAMPLING  0 every plane on a slice (trapezoid, 1 plane per voxel): one fetch; 1 the nearest slice;
+//             2 linear between the two slices around the plane (zero beyond the first and last)
+//   MASKED    1 when the view uses more than one stack: the per-pixel stack test
 const char* kSliceFragment = R"(
 uniform sampler2DArray u_volume;
 uniform usampler2D u_stack_of_pixel;
 uniform int u_stack;
 uniform int u_layers;
-uniform int u_mode;
-uniform int u_nearest;
 uniform ivec3 u_in_bits;
 in vec2 v_uv;
 flat in float v_z;
 layout(location = 0) out vec4 o_color;
-vec4 layer(float l) {
-  if (l < 0.0 || l >= float(u_layers)) return vec4(0.0);
-  return texture(u_volume, vec3(v_uv, l));
-}
 void main() {
 #if MASKED
   if (texelFetch(u_stack_of_pixel, ivec2(gl_FragCoord.xy), 0).r != uint(u_stack)) discard;
 #endif
+  float last = float(u_layers - 1);
+#if SAMPLING == 0
+  vec4 s = texture(u_volume, vec3(v_uv, v_z));
+#elif SAMPLING == 1
+  float l = floor(v_z + 0.5);
+  vec4 s = (l >= 0.0 && l <= last ? 1.0 : 0.0) * texture(u_volume, vec3(v_uv, clamp(l, 0.0, last)));
+#else
   float l0 = floor(v_z);
   float w = v_z - l0;
-  vec4 s;
-  if (w == 0.0) s = layer(l0);
-  else if (u_nearest != 0) s = layer(w < 0.5 ? l0 : l0 + 1.0);
-  else s = mix(layer(l0), layer(l0 + 1.0), w);
-  if (u_mode == 0) {
-    o_color = vec4(s.r, 0.0, 0.0, 0.0);
-  } else if (u_mode == 2) {
-    o_color = vec4(s.rgb, 0.0);
-  } else {
-    uint code = uint(clamp(floor(s.r * 255.0 + 0.5), 0.0, 255.0));
-    uint b = code & ((1u << uint(u_in_bits.z)) - 1u);
-    uint g = (code >> uint(u_in_bits.z)) & ((1u << uint(u_in_bits.y)) - 1u);
-    uint r = code >> uint(u_in_bits.z + u_in_bits.y);
-    o_color = vec4(vec3(float(r), float(g), float(b)) / 255.0, 0.0);
-  }
+  float wa = l0 >= 0.0 ? 1.0 - w : 0.0;
+  float wb = l0 + 1.0 <= last ? w : 0.0;
+  vec4 s = wa * texture(u_volume, vec3(v_uv, max(l0, 0.0))) + wb * texture(u_volume, vec3(v_uv, min(l0 + 1.0, last)));
+#endif
+#if MODE == 0
+  o_color = vec4(s.r, 0.0, 0.0, 0.0);
+#elif MODE == 2
+  o_color = vec4(s.rgb, 0.0);
+#else
+  uint code = uint(clamp(floor(s.r * 255.0 + 0.5), 0.0, 255.0));
+  uint b = code & ((1u << uint(u_in_bits.z)) - 1u);
+  uint g = (code >> uint(u_in_bits.z)) & ((1u << uint(u_in_bits.y)) - 1u);
+  uint r = code >> uint(u_in_bits.z + u_in_bits.y);
+  o_color = vec4(vec3(float(r), float(g), float(b)) / 255.0, 0.0);
+#endif
 }
 )";
 
@@ -91,11 +102,15 @@ void main() {
 // pass 1 the carries into R and G (added).
 const char* kCarryFragment = R"(#version 330 core
 uniform sampler2D u_snapshot;
+uniform usampler2D u_stack_of_pixel;
+uniform int u_stack;
 uniform int u_pass;
 uniform int u_keep_g;
 uniform int u_keep_b;
 layout(location = 0) out vec4 o_color;
 void main() {
+  // Only the pixels of the stack being drawn: the others keep the state their own carries left.
+  if (texelFetch(u_stack_of_pixel, ivec2(gl_FragCoord.xy), 0).r != uint(u_stack)) discard;
   vec4 t = texelFetch(u_snapshot, ivec2(gl_FragCoord.xy), 0);
   uvec3 c = uvec3(floor(t.rgb * 255.0 + 0.5));
   uint mask_g = (1u << uint(u_keep_g)) - 1u, mask_b = (1u << uint(u_keep_b)) - 1u;
@@ -164,15 +179,16 @@ struct GlRenderer::Gpu {
   GLuint carry_program = 0, vao = 0;
   struct Slice {
     GLuint program = 0;
-    GLint clip, axis, dims, first, spacing, volume, stack_of_pixel, stack, layers, mode, nearest, in_bits,
-        plane0, rects;
+    GLint clip, axis, dims, first, spacing, volume, stack_of_pixel, stack, layers, in_bits, plane0, rects,
+        eye_z, z_range;
   } slices[2]{};  // [0]: every pixel uses this stack; [1]: with the per-pixel stack test
   struct {
-    GLint snapshot, pass, keep_g, keep_b;
+    GLint snapshot, pass, keep_g, keep_b, stack_of_pixel, stack;
   } carry{};
 };
 
 GlRenderer::GlRenderer(const Volume& mu, GlSettings settings) : settings_(std::move(settings)) {
+  validate_gl_settings(settings_, "gl");  // settings built in code (benches, tests) are checked too
   dims_ = mu.dims;
   grid_.dims = mu.dims;
   grid_.spacing_mm = mu.spacing_mm;
@@ -220,9 +236,14 @@ GlRenderer::GlRenderer(const Volume& mu, GlSettings settings) : settings_(std::m
   gpu_ = std::make_unique<Gpu>();
   Gpu& g = *gpu_;
   auto loc = [&](GLuint p, const char* name) { return gl.GetUniformLocation(p, name); };
+  const int mode = !settings_.eight_bit() ? 0 : (settings_.feed == "before-interpolation" ? 2 : 1);
+  const int sampling = settings_.nearest() && !settings_.allow_interpolated_distribution
+                           ? (settings_.slices_per_voxel == 1 ? 0 : 1)
+                           : (settings_.slices_per_voxel == 1 && !settings_.midpoint() ? 0 : 2);
   for (int masked = 0; masked < 2; ++masked) {
-    const std::string fragment =
-        std::string("#version 330 core\n#define MASKED ") + (masked ? "1" : "0") + kSliceFragment;
+    const std::string fragment = "#version 330 core\n#define MASKED " + std::to_string(masked) +
+                                 "\n#define MODE " + std::to_string(mode) + "\n#define SAMPLING " +
+                                 std::to_string(sampling) + "\n" + kSliceFragment;
     Gpu::Slice& sl = g.slices[masked];
     sl.program = link(gl, kSliceVertex, fragment.c_str(), "slice");
     const GLuint p = sl.program;
@@ -230,12 +251,14 @@ GlRenderer::GlRenderer(const Volume& mu, GlSettings settings) : settings_(std::m
     sl.first = loc(p, "u_first"), sl.spacing = loc(p, "u_spacing"), sl.volume = loc(p, "u_volume");
     sl.stack_of_pixel = loc(p, "u_stack_of_pixel"), sl.stack = loc(p, "u_stack"),
     sl.layers = loc(p, "u_layers");
-    sl.mode = loc(p, "u_mode"), sl.nearest = loc(p, "u_nearest"), sl.in_bits = loc(p, "u_in_bits");
+    sl.in_bits = loc(p, "u_in_bits");
     sl.plane0 = loc(p, "u_plane0"), sl.rects = loc(p, "u_rects");
+    sl.eye_z = loc(p, "u_eye_z"), sl.z_range = loc(p, "u_z_range");
   }
   g.carry_program = link(gl, kScreenVertex, kCarryFragment, "carry");
-  g.carry = {loc(g.carry_program, "u_snapshot"), loc(g.carry_program, "u_pass"),
-             loc(g.carry_program, "u_keep_g"), loc(g.carry_program, "u_keep_b")};
+  g.carry = {loc(g.carry_program, "u_snapshot"),       loc(g.carry_program, "u_pass"),
+             loc(g.carry_program, "u_keep_g"),         loc(g.carry_program, "u_keep_b"),
+             loc(g.carry_program, "u_stack_of_pixel"), loc(g.carry_program, "u_stack")};
   gl.GenVertexArrays(1, &g.vao);
 
   // The three stacks.
@@ -365,24 +388,34 @@ GlRenderer::~GlRenderer() {
   gl.DeleteProgram(g.slices[1].program);
   gl.DeleteProgram(g.carry_program);
   gl.DeleteVertexArrays(1, &g.vao);
+  context_->release();
+}
+
+void GlRenderer::check_size(const Imager& imager) const {
+  const GlLimits& lim = context_->limits();
+  const int limit =
+      std::min({lim.max_texture_size, lim.max_renderbuffer_size, lim.max_viewport[0], lim.max_viewport[1]});
+  if (imager.cols > limit || imager.rows > limit)
+    throw Error("gl: imager \"" + imager.name + "\" has " + std::to_string(imager.cols) + " x " +
+                std::to_string(imager.rows) + " pixels, more than this context's limit of " +
+                std::to_string(limit) + " per side (" + context_->description() + ")");
 }
 
 RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
+  check_size(imager);  // before any per-pixel allocation
   RawRender raw;
   raw.geometry = slice_geometry(grid_, imager, pose);
   const SliceGeometry& geo = raw.geometry;
   const std::lock_guard<std::mutex> lock(mutex_);
   context_->make_current();
+  // Released at the end of the call (also on an error), so that the next call may come from another thread.
+  struct Release {
+    GlContext& c;
+    ~Release() { c.release(); }
+  } release{*context_};
   const GlApi& gl = context_->api();
-  const GlLimits& lim = context_->limits();
   Gpu& g = *gpu_;
   const int W = imager.cols, H = imager.rows;
-  const int limit =
-      std::min({lim.max_texture_size, lim.max_renderbuffer_size, lim.max_viewport[0], lim.max_viewport[1]});
-  if (W > limit || H > limit)
-    throw Error("gl: imager \"" + imager.name + "\" has " + std::to_string(W) + " x " + std::to_string(H) +
-                " pixels, more than this context's limit of " + std::to_string(limit) + " per side (" +
-                context_->description() + ")");
 
   // Framebuffer (re)made for this size.
   const bool eight = settings_.eight_bit();
@@ -418,8 +451,8 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
       throw Error(std::string("gl: the ") + (eight ? "RGBA8" : "R32F") + " framebuffer of " +
                   std::to_string(W) + " x " + std::to_string(H) + " is incomplete (status " + hex + ")");
     }
-    g.width = W, g.height = H;
     gl.check("making the framebuffer");
+    g.width = W, g.height = H;
   }
   gl.BindFramebuffer(GL_FRAMEBUFFER, g.fbo);
   const GLenum draw_buffer = GL_COLOR_ATTACHMENT0;
@@ -428,6 +461,7 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
   gl.Viewport(0, 0, W, H);
   gl.Disable(GL_SCISSOR_TEST);
   gl.ColorMask(GL_TRUE, GL_TRUE, GL_TRUE, GL_TRUE);
+  gl.Disable(GL_DITHER);  // the spec allows dithering into RGBA8; the accumulator needs exact bytes
   gl.ClearColor(0, 0, 0, 0);
   gl.Clear(GL_COLOR_BUFFER_BIT);
 
@@ -440,7 +474,6 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
   gl.BlendFunc(GL_ONE, GL_ONE);
   gl.Enable(GL_SCISSOR_TEST);
   Eigen::Matrix4f clip = geo.clip_from_index.cast<float>();
-  const int mode = !eight ? 0 : (settings_.feed == "before-interpolation" ? 2 : 1);
 
   const Gpu::Slice* sl = &g.slices[0];
   auto use_slice_program = [&](int k) {
@@ -455,23 +488,31 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
     gl.Uniform1i(sl->stack_of_pixel, 1);
     gl.Uniform1i(sl->stack, k);
     gl.Uniform1i(sl->layers, static_cast<GLint>(dims_[k]));
-    gl.Uniform1i(sl->mode, mode);
-    gl.Uniform1i(sl->nearest, settings_.nearest() ? 1 : 0);
     if (scheme_) gl.Uniform3i(sl->in_bits, scheme_->in_bits[0], scheme_->in_bits[1], scheme_->in_bits[2]);
     gl.ActiveTexture(GL_TEXTURE0);
     gl.BindTexture(GL_TEXTURE_2D_ARRAY, g.stacks[k]);
     gl.ActiveTexture(GL_TEXTURE1);
     gl.BindTexture(GL_TEXTURE_2D, g.stack_of_pixel);
     gl.Uniform1i(sl->rects, 3);
+    gl.Uniform4f(sl->eye_z, static_cast<float>(geo.eye_z_from_index[0]),
+                 static_cast<float>(geo.eye_z_from_index[1]), static_cast<float>(geo.eye_z_from_index[2]),
+                 static_cast<float>(geo.eye_z_from_index[3]));
+    gl.Uniform2f(sl->z_range, static_cast<float>(geo.near_mm), static_cast<float>(geo.far_mm));
+    gl.Enable(GL_CLIP_DISTANCE0);
+    gl.Enable(GL_CLIP_DISTANCE1);
     gl.ActiveTexture(GL_TEXTURE3);
     gl.BindTexture(GL_TEXTURE_2D, g.rects[k]);
   };
-  auto carry = [&](const std::array<int, 4>& box) {
+  auto carry = [&](const std::array<int, 4>& box, int k) {
     gl.ActiveTexture(GL_TEXTURE2);
     gl.BindTexture(GL_TEXTURE_2D, g.snapshot);
     gl.CopyTexSubImage2D(GL_TEXTURE_2D, 0, box[0], box[1], box[0], box[1], box[2], box[3]);
+    gl.Disable(GL_CLIP_DISTANCE0);  // the carry shader writes no clip distances
+    gl.Disable(GL_CLIP_DISTANCE1);
     gl.UseProgram(g.carry_program);
     gl.Uniform1i(g.carry.snapshot, 2);
+    gl.Uniform1i(g.carry.stack_of_pixel, 1);
+    gl.Uniform1i(g.carry.stack, k);
     gl.Uniform1i(g.carry.keep_g, scheme_->keep_G);
     gl.Uniform1i(g.carry.keep_b, scheme_->keep_B);
     gl.BlendEquation(GL_FUNC_REVERSE_SUBTRACT);  // dst - src: clear the high bits
@@ -507,7 +548,7 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
       done += batch;
       raw.planes += batch;
       if (done < planes.count && eight && settings_.carry_every_override >= 0) {
-        carry(box);
+        carry(box, k);
         use_slice_program(k);
         gl.Uniform1f(sl->spacing, static_cast<float>(planes.spacing));
       }
@@ -515,6 +556,8 @@ RawRender GlRenderer::render_raw(const Imager& imager, const Pose& pose) const {
   }
   gl.Disable(GL_BLEND);
   gl.Disable(GL_SCISSOR_TEST);
+  gl.Disable(GL_CLIP_DISTANCE0);
+  gl.Disable(GL_CLIP_DISTANCE1);
 
   const size_t pixels = static_cast<size_t>(W) * static_cast<size_t>(H);
   gl.PixelStorei(GL_PACK_ALIGNMENT, 1);
@@ -546,13 +589,19 @@ std::vector<double> GlRenderer::recover_U(const RawRender& raw) const {
 
 void GlRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                              RenderStats* stats) const {
+  check_size(imager);  // before the output image is allocated
   out.reset(imager.cols, imager.rows, render_channel_names(request, pose));
   const RawRender raw = render_raw(imager, pose);
   const size_t pixels = raw.geometry.stack.size();
   if (request.want_U) *out.find("U") = recover_U(raw);
   if (request.want_L) *out.find("L") = raw.geometry.chord_mm;
-  int64_t saturated = 0;
-  for (const Rgb8& c : raw.rgb) saturated += c.r == 255;
+  // Saturated pixels: of the base render, or of the worst of the derivative renders if more.
+  auto count_saturated = [](const RawRender& r) {
+    int64_t n = 0;
+    for (const Rgb8& c : r.rgb) n += c.r == 255;
+    return n;
+  };
+  int64_t saturated = count_saturated(raw);
   if (request.derivatives) {
     const auto names = pose.parameter_names();
     for (size_t n = 0; n < names.size(); ++n) {
@@ -565,8 +614,7 @@ void GlRenderer::render_into(const Imager& imager, const Pose& pose, const Rende
       minus.values[n] -= step;
       const RawRender rp = render_raw(imager, plus), rm = render_raw(imager, minus);
       const std::vector<double> up = recover_U(rp), um = recover_U(rm);
-      for (const Rgb8& c : rp.rgb) saturated += c.r == 255;
-      for (const Rgb8& c : rm.rgb) saturated += c.r == 255;
+      saturated = std::max({saturated, count_saturated(rp), count_saturated(rm)});
       std::vector<double>& d = *out.find("dU/d" + names[n]);
       for (size_t p = 0; p < pixels; ++p) d[p] = (up[p] - um[p]) / (2.0 * step);
     }

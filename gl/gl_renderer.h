@@ -27,7 +27,7 @@
 //   parameter.
 // Channel L: the chord through the support box (-1, n)^3, computed on the CPU (as "trilinear").
 // Thread safety: one GL context per renderer, bound to the calling thread for each call under a
-//   mutex; calls from several threads are serialised.
+//   mutex and released at its end; calls from several threads are serialised.
 #pragma once
 
 #include <cstdint>
@@ -80,6 +80,8 @@ class GlRenderer : public Renderer {
 
  private:
   struct Gpu;
+  // Throws naming the imager and the limit when it exceeds this context's framebuffer size.
+  void check_size(const Imager& imager) const;
   GlSettings settings_;
   std::array<int64_t, 3> dims_{0, 0, 0};
   Volume grid_;  // the volume's geometry (no data)

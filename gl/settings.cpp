@@ -1,5 +1,6 @@
 #include "gl/settings.h"
 
+#include "core/error.h"
 #include "core/strict_json.h"
 #include "gl/accumulator.h"
 
@@ -11,6 +12,31 @@ std::string GlSettings::describe() const {
   std::string s = accumulator;
   if (eight_bit()) s += " " + feed;
   return s + " " + filter + " " + rule + " x" + std::to_string(slices_per_voxel);
+}
+
+void validate_gl_settings(const GlSettings& s, const std::string& what) {
+  auto bad = [&](const std::string& field, const std::string& msg) {
+    throw Error(what + ": render.gl." + field + ": " + msg);
+  };
+  auto known = [&](const std::string& field, const std::string& v, std::initializer_list<const char*> names) {
+    for (const char* n : names)
+      if (v == n) return;
+    bad(field, "unknown value \"" + v + "\"");
+  };
+  known("context", s.context, {"auto", "osmesa", "egl"});
+  known("accumulator", s.accumulator, {"float32", "0-4-4", "2-3-3", "0-3-5"});
+  known("feed", s.feed, {"after-interpolation", "before-interpolation"});
+  known("filter", s.filter, {"linear", "nearest"});
+  known("rule", s.rule, {"trapezoid", "midpoint"});
+  if (s.slices_per_voxel != 1 && s.slices_per_voxel != 2 && s.slices_per_voxel != 4)
+    bad("slices_per_voxel", "must be 1, 2 or 4");
+  if (s.eight_bit() && s.feed == "before-interpolation" && !s.nearest() && !s.allow_interpolated_distribution)
+    bad("filter", "feed \"before-interpolation\" needs \"nearest\" (seed 5.2.2, fig. 5.9)");
+  if (s.midpoint() && s.nearest())
+    bad("rule", "\"midpoint\" interpolates between slices and needs filter \"linear\"");
+  if (s.mu_max_per_mm && !(*s.mu_max_per_mm > 0)) bad("mu_max_per_mm", "must be > 0");
+  if (!(s.step_translation_mm > 0) || !(s.step_rotation_deg > 0) || !(s.step_quaternion > 0))
+    bad("derivative_step", "steps must be > 0");
 }
 
 GlSettings parse_gl_settings(const nlohmann::json& j, const std::string& file) {
@@ -66,6 +92,7 @@ GlSettings parse_gl_settings(const nlohmann::json& j, const std::string& file) {
     df.finish();
   }
   f.finish();
+  validate_gl_settings(s, file);
   return s;
 }
 

@@ -55,5 +55,10 @@ struct GlSettings {
 
 // Parses render.gl strictly; `file` names the scene in messages ("<file>: render.gl.feed: ...").
 GlSettings parse_gl_settings(const nlohmann::json& j, const std::string& file);
+// Checks settings however they were made (the renderer calls it; benches and tests build settings in
+// code): known names, slices_per_voxel 1, 2 or 4, before-interpolation with nearest filtering (unless
+// allow_interpolated_distribution), midpoint with linear filtering, positive window and steps.
+// Throws drrlab::Error "<what>: render.gl.<field>: ...".
+void validate_gl_settings(const GlSettings& s, const std::string& what);
 
 }  // namespace drrlab::gl

@@ -71,10 +71,11 @@ SliceGeometry slice_geometry(const Volume& mu, const Imager& im, const Pose& pos
   C(0, 2) = (2.0 / im.cols) * (cx + 0.5) - 1.0;
   C(1, 1) = (2.0 / im.rows) * (f / im.dv_mm);
   C(1, 2) = (2.0 / im.rows) * (cy + 0.5) - 1.0;
-  C(2, 2) = (far + near) / (far - near);
-  C(2, 3) = -2.0 * far * near / (far - near);
-  C(3, 2) = 1.0;
+  C(3, 2) = 1.0;  // the depth row stays zero: near and far are clip distances
   g.clip_from_index = C * E * T_w_ijk.matrix();
+  g.eye_z_from_index = (E * T_w_ijk.matrix()).row(2).transpose();
+  g.near_mm = near;
+  g.far_mm = far;
   g.source_index = T_ijk_w * im.source_w_mm;
 
   // Per pixel: best stack, path-length factor, chord.

@@ -13,8 +13,11 @@
 //   of the imaging model (core/imaging_model.h) is the window point (c + 1/2, r + 1/2): with
 //       col(p) = (f / du) x/z + c_x,   c_x = (n_c - 1)/2 - ((center - source) . u) / du
 //   (and alike for rows), the clip matrix is S P'' of eq. 4.17 with x_min = 0, x_max = n_c,
-//   f k_x = f / du, x_0 = c_x + 1/2, and the near and far planes z = 1e-6 f and z = f: nothing
-//   behind the source or beyond the detector is summed. Rasterisation samples every slice at the
+//   f k_x = f / du, x_0 = c_x + 1/2. The depth row is zero (no depth test is used); the near and far
+//   planes z = 1e-6 f and z = f are user clip distances (gl_ClipDistance) computed from the eye z as an
+//   affine function of the index, so the far plane is placed to float precision of z (~1e-4 mm), not
+//   to that of a perspective depth (a few per cent of f): nothing behind the source or beyond the
+//   detector is summed. Rasterisation samples every slice at the
 //   pixel centre's ray, so each pixel integrates along exactly the ray of the imaging model.
 // Choice of stack (per pixel, seed 4.4): the stack whose slice normal is most nearly parallel to
 //   the pixel's ray, score_k = |d_k| / |grad x_k| with d the ray in index units; ties go to the
@@ -37,7 +40,9 @@
 namespace drrlab::gl {
 
 struct SliceGeometry {
-  Eigen::Matrix4d clip_from_index = Eigen::Matrix4d::Zero();  // P * M of eq. 4.8 (index -> clip)
+  Eigen::Matrix4d clip_from_index = Eigen::Matrix4d::Zero();   // P * M of eq. 4.8 (index -> clip)
+  Eigen::Vector4d eye_z_from_index = Eigen::Vector4d::Zero();  // z_e = this . (x, 1)
+  double near_mm = 0, far_mm = 0;                              // clip distances z_e - near, far - z_e
   Eigen::Vector3d source_index = Eigen::Vector3d::Zero();
   double f_mm = 0;  // source to detector plane
   int cols = 0, rows = 0;

@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <random>
+#include <thread>
 
 #include "core/error.h"
 #include "core/phantom.h"
@@ -206,6 +207,37 @@ TEST(GlFloat32, StiffGeometries) {
       {"imager \"ap\"", "source lies in the detector plane"});
 }
 
+TEST(GlClipping, PlanesStopAtTheDetectorAndStartAtTheSource) {
+  // Planes of mu_j = 0.001 (j + 1) across y, constant in x and z, seen along +y; the source and then
+  // the detector placed a quarter voxel past a plane inside the volume. The central pixel's sum is
+  // exactly that of the planes between them (to float rounding): a clip plane off by more than a
+  // quarter voxel (0.5 mm) would add or drop one.
+  const int64_t n = 40;
+  std::vector<float> data(static_cast<size_t>(8 * n * 8));
+  for (int64_t k = 0; k < 8; ++k)
+    for (int64_t j = 0; j < n; ++j)
+      for (int64_t i = 0; i < 8; ++i) data[static_cast<size_t>(i + 8 * (j + n * k))] = 0.001f * (j + 1);
+  const Volume v = volume_of({8, n, 8}, Vec(2, 2, 2), data);  // plane j at y = 2 j - 39
+  const GlRenderer gl(v, osmesa());
+  auto plane_y = [&](int64_t j) { return 2.0 * static_cast<double>(j) - 39.0; };
+  for (const auto& [first, last] : {std::pair<int64_t, int64_t>{0, 24}, {13, 39}, {7, 30}}) {
+    Imager im;
+    im.name = "ap";
+    // The source a quarter voxel before plane `first` (or far away), the detector a quarter voxel after
+    // `last`.
+    im.source_w_mm = Vec(0, first == 0 ? -2000.0 : plane_y(first) - 0.5, 0);
+    im.center_w_mm = Vec(0, plane_y(last) + 0.5, 0);
+    im.u_w = Vec::UnitX();
+    im.v_w = Vec(0, 0, -1);
+    im.cols = im.rows = 5;
+    im.du_mm = im.dv_mm = 0.01;
+    const RawRender raw = gl.render_raw(im, test::euler_pose({0, 0, 0, 0, 0, 0}));
+    double want = 0;
+    for (int64_t j = first; j <= last; ++j) want += 0.001 * static_cast<double>(j + 1);
+    EXPECT_NEAR(raw.sum[12], want, 1e-5 * want) << "planes " << first << " to " << last;
+  }
+}
+
 TEST(GlStacks, BestStackChangesAcrossAWideDetectorWithASmallSeam) {
   // A pose at 45 degrees about z: the rays' dominant axis changes from x to y across the detector.
   const Volume& v = phantom_volume();
@@ -237,6 +269,7 @@ TEST(GlStacks, BestStackChangesAcrossAWideDetectorWithASmallSeam) {
               static_cast<long long>(n_seam), seam, other, peak);
   EXPECT_GT(n_seam, 0);
   EXPECT_LT(seam, 2e-2 * peak);
+  EXPECT_LE(seam, other);  // the seam is no worse than the slicing error elsewhere
 }
 
 // ---------------------------------------------------------------------------------
@@ -274,14 +307,40 @@ PlaneStack plane_stack(const std::vector<uint8_t>& codes) {
   return s;
 }
 
-// Renders `codes` and checks every central pixel against the model; returns the recovered sum.
+// The code each plane adds to a central pixel, from the codes of the slices (gl/slicing.h planes):
+// the slice itself (1 plane per voxel), the nearest slice, or the 8-bit rounding of the linear
+// interpolation between the two slices around the plane (exact when that is an integer).
+std::vector<uint8_t> plane_codes(const std::vector<uint8_t>& codes, const GlSettings& s) {
+  const int64_t n = static_cast<int64_t>(codes.size());
+  const StackPlanes planes = stack_planes(n, s.slices_per_voxel, s.midpoint());
+  auto at = [&](int64_t l) {
+    return l >= 0 && l < n ? static_cast<double>(codes[static_cast<size_t>(l)]) : 0.0;
+  };
+  std::vector<uint8_t> out;
+  for (int j = 0; j < planes.count; ++j) {
+    const double z = planes.first + planes.spacing * j;
+    double v;
+    if (s.nearest()) {
+      v = at(static_cast<int64_t>(std::floor(z + 0.5)));
+    } else {
+      const double l0 = std::floor(z), w = z - l0;
+      v = (1 - w) * at(static_cast<int64_t>(l0)) + w * at(static_cast<int64_t>(l0) + 1);
+    }
+    out.push_back(static_cast<uint8_t>(std::floor(v + 0.5)));
+  }
+  return out;
+}
+
+// Renders slices of `codes` and checks every central pixel against the model fed the planes'
+// codes; returns the recovered sum.
 uint64_t check_against_model(const std::vector<uint8_t>& codes, GlSettings settings, int model_override) {
   const PlaneStack s = plane_stack(codes);
   settings.mu_max_per_mm = 1.0;  // code = round(255 mu): the volume holds code / 255
   const GlRenderer gl(s.volume, settings);
   const RawRender raw = gl.render_raw(s.imager, test::euler_pose({0, 0, 0, 0, 0, 0}));
+  const std::vector<uint8_t> planes = plane_codes(codes, settings);
   AccumulatorModel model(*gl.scheme());
-  model.accumulate(codes, model_override);
+  model.accumulate(planes, model_override);
   for (size_t p : s.central) {
     EXPECT_EQ(raw.geometry.stack[p], 2);
     const Rgb8 got = raw.rgb[p];
@@ -293,9 +352,10 @@ uint64_t check_against_model(const std::vector<uint8_t>& codes, GlSettings setti
       break;
     }
   }
+  EXPECT_EQ(raw.planes, static_cast<int64_t>(planes.size()));
   EXPECT_EQ(raw.carries, settings.carry_every_override < 0
                              ? 0
-                             : gl.scheme()->carries_for(static_cast<int64_t>(codes.size())));
+                             : gl.scheme()->carries_for(static_cast<int64_t>(planes.size())));
   return model.recover();
 }
 
@@ -334,17 +394,35 @@ TEST(GlAccumulator, BitExactOnLongRandomSequencesWithRepeatedCarries) {
   }
 }
 
+TEST(GlAccumulator, BitExactWithTwoPlanesPerVoxel) {
+  // Planes between slices: the nearest slice (before interpolation) or the mean of the two slices
+  // (after interpolation; even codes, so the 8-bit rounding of the mean is exact).
+  std::mt19937_64 rng(9);
+  std::uniform_int_distribution<int> half(0, 50);
+  std::vector<uint8_t> codes(40);
+  for (auto& c : codes) c = static_cast<uint8_t>(2 * half(rng));
+  for (const auto& name : bit_scheme_names())
+    for (const char* feed : {"after-interpolation", "before-interpolation"}) {
+      GlSettings settings = osmesa(name, feed);
+      settings.slices_per_voxel = 2;
+      const auto planes = plane_codes(codes, settings);
+      EXPECT_EQ(check_against_model(codes, settings, 0), sum_of(planes)) << name << " " << feed;
+    }
+}
+
 TEST(GlAccumulator, SaturationAtCapacityMatchesTheModel) {
   // Past the capacity R saturates at 255; the framebuffer holds the state the model predicts and the
   // renderer counts the pixels.
   for (const auto& name : bit_scheme_names()) {
     const BitScheme& s = bit_scheme(name);
-    const size_t n = static_cast<size_t>(s.capacity() / 255) * 11 / 10 + 40;
-    if (n > 2000) continue;  // 0-3-5 holds 4112 top codes: more slices than a texture array has
-    const std::vector<uint8_t> codes(n, 255);
-    EXPECT_LT(check_against_model(codes, osmesa(name), 0), sum_of(codes)) << name;
+    const size_t planes = static_cast<size_t>(s.capacity() / 255) * 11 / 10 + 40;
+    // 0-3-5 holds 4112 top codes, more slices than a texture array has: 4 planes per slice (nearest
+    // slice, before interpolation) then.
+    GlSettings settings = planes > 2000 ? osmesa(name, "before-interpolation") : osmesa(name);
+    if (planes > 2000) settings.slices_per_voxel = 4;
+    const std::vector<uint8_t> codes(planes / static_cast<size_t>(settings.slices_per_voxel) + 1, 255);
+    EXPECT_LT(check_against_model(codes, settings, 0), sum_of(plane_codes(codes, settings))) << name;
     const PlaneStack st = plane_stack(codes);
-    GlSettings settings = osmesa(name);
     settings.mu_max_per_mm = 1.0;
     const GlRenderer gl(st.volume, settings);
     RenderStats stats;
@@ -369,30 +447,35 @@ TEST(GlAccumulator, EightBitUWithinTheQuantisationBoundOfFloat32) {
   // by at most 1/2 (texel rounding) + 1/2 (rounding of the filtered value) + 1/2 (8-bit weights of the
   // hardware filter); the bound per pixel is that times the planes inside times mm per plane.
   const Volume& v = phantom_volume();
-  const View view = views()[1];
-  for (const char* feed : {"after-interpolation", "before-interpolation"}) {
-    GlSettings f32 = osmesa();
-    if (std::string(feed) == "before-interpolation") f32.filter = "nearest";
-    const GlRenderer ref(v, f32);
-    const auto Uf = ref.render(view.imager, view.pose, {}).channel("U");
-    for (const auto& name : bit_scheme_names()) {
-      const GlRenderer gl(v, osmesa(name, feed));
-      const RawRender raw = gl.render_raw(view.imager, view.pose);
-      const auto U = gl.recover_U(raw);
-      const double per_sample = std::string(feed) == "before-interpolation" ? 0.5 : 1.5;
-      int64_t inside = 0;
-      for (size_t p = 0; p < U.size(); ++p) {
-        const double bound = (per_sample * (raw.geometry.planes_inside[p] + 1) / gl.codes_per_mu()) *
-                                 raw.geometry.mm_per_index[p] +
-                             1e-5 * Uf[p];
-        inside += std::abs(U[p] - Uf[p]) <= bound;
+  // The oblique view, and a 45-degree view whose pixels use two stacks (each with its own carries).
+  const View wide{"two stacks", test::ap_imager(96, 32, 6.0, 500.0, 900.0),
+                  test::euler_pose({0, 0, 0, 0, 0, 45})};
+  EXPECT_GT(slice_geometry(v, wide.imager, wide.pose).pixels_per_stack[0], 0);
+  EXPECT_GT(slice_geometry(v, wide.imager, wide.pose).pixels_per_stack[1], 0);
+  for (const View& view : {views()[1], wide})
+    for (const char* feed : {"after-interpolation", "before-interpolation"}) {
+      GlSettings f32 = osmesa();
+      if (std::string(feed) == "before-interpolation") f32.filter = "nearest";
+      const GlRenderer ref(v, f32);
+      const auto Uf = ref.render(view.imager, view.pose, {}).channel("U");
+      for (const auto& name : bit_scheme_names()) {
+        const GlRenderer gl(v, osmesa(name, feed));
+        const RawRender raw = gl.render_raw(view.imager, view.pose);
+        const auto U = gl.recover_U(raw);
+        const double per_sample = std::string(feed) == "before-interpolation" ? 0.5 : 1.5;
+        int64_t inside = 0;
+        for (size_t p = 0; p < U.size(); ++p) {
+          const double bound = (per_sample * (raw.geometry.planes_inside[p] + 1) / gl.codes_per_mu()) *
+                                   raw.geometry.mm_per_index[p] +
+                               1e-5 * Uf[p];
+          inside += std::abs(U[p] - Uf[p]) <= bound;
+        }
+        const double share = static_cast<double>(inside) / static_cast<double>(U.size());
+        std::printf("%s, %s %s: %.4f %% of pixels within the quantisation bound, U rel RMS %.3e\n", view.name,
+                    name.c_str(), feed, 100 * share, rel_rms(U, Uf));
+        EXPECT_GE(share, 0.999) << view.name << " " << name << " " << feed;
       }
-      const double share = static_cast<double>(inside) / static_cast<double>(U.size());
-      std::printf("%s %s: %.4f %% of pixels within the quantisation bound, U rel RMS %.3e\n", name.c_str(),
-                  feed, 100 * share, rel_rms(U, Uf));
-      EXPECT_GE(share, 0.999) << name << " " << feed;
     }
-  }
 }
 
 // ---------------------------------------------------------------------------------
@@ -498,6 +581,32 @@ TEST(GlBadInput, SettingsAreCheckedStrictly) {
   scene["render"] = {{"method", "gl"}, {"gl", {{"accumulator", "2-3-3"}, {"mu_max_per_mm", 0.05}}}};
   const Scene ok = parse_scene(scene, "s.json");
   EXPECT_EQ(parse_gl_settings(ok.render.method_settings, "s.json").accumulator, "2-3-3");
+}
+
+TEST(GlBadInput, SettingsMadeInCodeAreCheckedByTheRenderer) {
+  const Volume& v = phantom_volume();
+  GlSettings zero = osmesa();
+  zero.slices_per_voxel = 0;
+  test::expect_error([&] { GlRenderer gl(v, zero); }, {"render.gl.slices_per_voxel"});
+  GlSettings mid = osmesa();
+  mid.rule = "midpoint";
+  mid.filter = "nearest";
+  test::expect_error([&] { GlRenderer gl(v, mid); }, {"render.gl.rule", "linear"});
+  GlSettings before = osmesa("0-4-4", "before-interpolation");
+  before.filter = "linear";
+  test::expect_error([&] { GlRenderer gl(v, before); }, {"render.gl.filter", "fig. 5.9"});
+}
+
+TEST(GlContext, CallsFromAnotherThreadRenderTheSameImage) {
+  // The context is released after each call, so another thread may bind it.
+  const Volume& v = phantom_volume();
+  const GlRenderer gl(v, osmesa());
+  const View view = views()[1];
+  const auto here = gl.render(view.imager, view.pose, {}).channel("U");
+  std::vector<double> there;
+  std::thread t([&] { there = gl.render(view.imager, view.pose, {}).channel("U"); });
+  t.join();
+  EXPECT_EQ(here, there);
 }
 
 TEST(GlCli, ContextFailureIsOneLineExitOneAndNoFile) {

@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <map>
 #include <string>
+#include <tuple>
 #include <vector>
 
 #include "app/bench/bench_util.h"
@@ -214,18 +215,19 @@ void run_gl_bench(const GlBenchOptions& o) {
   std::vector<Row> rows;
   std::vector<std::string> written;
   std::vector<std::string> peers;  // lines of the peer table
-  bench::Csv peer_csv("ct,size,method,ms_per_drr");
+  bench::Csv peer_csv("ct,size,method,ms_per_drr,rel_rms_vs_trilinear");
   const std::vector<GlSettings> all = modes(o);
   for (Case& c : cases) {
     const ExactCaster exact(c.mu);
     const TrilinearIntegrator tri(c.mu);
+    SceneData tg_data;
     std::unique_ptr<Renderer> tg;
     if (!c.transgraph.empty()) {
       Scene s = bench::method_scene("transgraph");
       s.render.transgraph = c.transgraph;
       s.render.precision = "float32";
-      SceneData d;
-      tg = make_renderer(s, d);
+      tg_data.mu = c.mu;  // the method reads the file; the pipeline hands it the volume too
+      tg = make_renderer(s, tg_data);
     }
     std::map<int, std::vector<double>> ref_exact, ref_tri;
     for (int n : o.sizes) {
@@ -237,15 +239,19 @@ void run_gl_bench(const GlBenchOptions& o) {
       const double t_tri =
           time_per_call(std::max(1, o.repeat / 2), [&] { tri.render_into(im, c.pose, {}, img); });
       ref_tri[n] = img.channel("U");
-      double t_tg = NAN;
-      if (tg) t_tg = time_per_call(o.repeat, [&] { tg->render_into(im, c.pose, {}, img); });
-      for (auto [name, t] : {std::pair<const char*, double>{"exact", t_exact},
-                             {"trilinear", t_tri},
-                             {"transgraph-float32", t_tg}}) {
+      double t_tg = NAN, e_tg = NAN;
+      if (tg) {
+        t_tg = time_per_call(o.repeat, [&] { tg->render_into(im, c.pose, {}, img); });
+        e_tg = errors(img.channel("U"), ref_tri[n]).rms;
+      }
+      const double e_exact = errors(ref_exact[n], ref_tri[n]).rms;
+      for (auto [name, t, e] : {std::tuple<const char*, double, double>{"exact", t_exact, e_exact},
+                                {"trilinear", t_tri, 0.0},
+                                {"transgraph-float32", t_tg, e_tg}}) {
         if (!std::isfinite(t)) continue;
-        peer_csv.cell(c.name).cell(n).cell(name).number(1e3 * t).end_row();
+        peer_csv.cell(c.name).cell(n).cell(name).number(1e3 * t).number(e).end_row();
         peers.push_back(c.name + "  " + std::to_string(n) + "^2  " + name + "  " +
-                        bench::fmt("%.2f", 1e3 * t) + " ms");
+                        bench::fmt("%.2f", 1e3 * t) + " ms  U rel RMS vs trilinear " + bench::fmt("%.2e", e));
       }
     }
     std::map<std::string, std::vector<double>> twins;  // float32 U by filter/rule/spv/size
@@ -395,7 +401,7 @@ void run_gl_derivative_bench(const DerivOptions& o) {
         Series s;
         s.label = c.tag + " " + acc + " x" + std::to_string(spv);
         s.lines = true;
-        for (double h : {0.125, 0.25, 0.5, 1.0, 2.0, 4.0}) {
+        for (double h : {0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0}) {
           GlSettings g;
           g.context = o.context;
           g.accumulator = acc;
