@@ -18,6 +18,9 @@ add_library(drrlab_gl STATIC
   slicing.cpp
 )
 add_library(drrlab::gl ALIAS drrlab_gl)
-target_link_libraries(drrlab_gl PUBLIC drrlab::core PkgConfig::OSMESA PkgConfig::EGL PRIVATE drrlab::warnings)
+# libOSMesa and libEGL are opened at run time (gl/context.cpp), only their headers are used here: linked,
+# they would load LLVM into every drrlab process.
+target_link_libraries(drrlab_gl PUBLIC drrlab::core PRIVATE drrlab::warnings ${CMAKE_DL_LIBS})
+target_include_directories(drrlab_gl PRIVATE ${OSMESA_INCLUDE_DIRS} ${EGL_INCLUDE_DIRS})
 target_include_directories(drrlab_gl PUBLIC ${PROJECT_SOURCE_DIR})
 target_compile_definitions(drrlab_gl PUBLIC DRRLAB_WITH_GL=1)

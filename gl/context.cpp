@@ -3,6 +3,7 @@
 #include <EGL/egl.h>
 #include <EGL/eglext.h>
 #include <GL/osmesa.h>
+#include <dlfcn.h>
 
 #include <cstring>
 #include <vector>
@@ -10,6 +11,81 @@
 #include "core/error.h"
 
 namespace drrlab::gl {
+
+namespace {
+
+// libOSMesa and libEGL are opened when a context is first asked for, not linked: they bring LLVM
+// (libLLVM-15, ~100 MB), whose loading and relocation cost every drrlab process ~0.08 s and 50 MB,
+// also those that never render with "gl".
+void* open_library(const char* name, const char* api) {
+  void* h = dlopen(name, RTLD_NOW | RTLD_LOCAL);
+  if (!h) {
+    const char* why = dlerror();
+    throw Error(std::string("gl context (") + api + "): cannot load " + name + " (" + (why ? why : "?") +
+                "); install it with bash cmake/install-deps.sh");
+  }
+  return h;
+}
+
+template <class F>
+void symbol(void* lib, F*& out, const char* name, const char* api) {
+  out = reinterpret_cast<F*>(dlsym(lib, name));
+  if (!out) throw Error(std::string("gl context (") + api + "): " + name + " is missing from its library");
+}
+
+struct OsmesaLib {
+  decltype(&::OSMesaCreateContextAttribs) CreateContextAttribs = nullptr;
+  decltype(&::OSMesaDestroyContext) DestroyContext = nullptr;
+  decltype(&::OSMesaMakeCurrent) MakeCurrent = nullptr;
+  decltype(&::OSMesaGetCurrentContext) GetCurrentContext = nullptr;
+  decltype(&::OSMesaGetProcAddress) GetProcAddress = nullptr;
+};
+
+const OsmesaLib& osm() {
+  static const OsmesaLib lib = [] {
+    void* h = open_library("libOSMesa.so.8", "osmesa");
+    OsmesaLib l;
+    symbol(h, l.CreateContextAttribs, "OSMesaCreateContextAttribs", "osmesa");
+    symbol(h, l.DestroyContext, "OSMesaDestroyContext", "osmesa");
+    symbol(h, l.MakeCurrent, "OSMesaMakeCurrent", "osmesa");
+    symbol(h, l.GetCurrentContext, "OSMesaGetCurrentContext", "osmesa");
+    symbol(h, l.GetProcAddress, "OSMesaGetProcAddress", "osmesa");
+    return l;
+  }();
+  return lib;
+}
+
+struct EglLib {
+  decltype(&::eglGetProcAddress) GetProcAddress = nullptr;
+  decltype(&::eglInitialize) Initialize = nullptr;
+  decltype(&::eglBindAPI) BindAPI = nullptr;
+  decltype(&::eglChooseConfig) ChooseConfig = nullptr;
+  decltype(&::eglCreateContext) CreateContext = nullptr;
+  decltype(&::eglDestroyContext) DestroyContext = nullptr;
+  decltype(&::eglMakeCurrent) MakeCurrent = nullptr;
+  decltype(&::eglGetCurrentContext) GetCurrentContext = nullptr;
+  decltype(&::eglGetError) GetError = nullptr;
+};
+
+const EglLib& egl() {
+  static const EglLib lib = [] {
+    void* h = open_library("libEGL.so.1", "egl");
+    EglLib l;
+    symbol(h, l.GetProcAddress, "eglGetProcAddress", "egl");
+    symbol(h, l.Initialize, "eglInitialize", "egl");
+    symbol(h, l.BindAPI, "eglBindAPI", "egl");
+    symbol(h, l.ChooseConfig, "eglChooseConfig", "egl");
+    symbol(h, l.CreateContext, "eglCreateContext", "egl");
+    symbol(h, l.DestroyContext, "eglDestroyContext", "egl");
+    symbol(h, l.MakeCurrent, "eglMakeCurrent", "egl");
+    symbol(h, l.GetCurrentContext, "eglGetCurrentContext", "egl");
+    symbol(h, l.GetError, "eglGetError", "egl");
+    return l;
+  }();
+  return lib;
+}
+
+}  // namespace
 
 void GlApi::load(const std::function<void*(const char*)>& get_proc, const std::string& what) {
 #define DRRLAB_GL_LOAD(type, name)                     \
@@ -69,24 +145,24 @@ class OsmesaContext final : public GlContext {
                            OSMESA_CONTEXT_MINOR_VERSION,
                            3,
                            0};
-    ctx_ = OSMesaCreateContextAttribs(attribs, nullptr);
+    ctx_ = osm().CreateContextAttribs(attribs, nullptr);
     if (!ctx_)
       throw Error("gl context (osmesa): OSMesaCreateContextAttribs found no OpenGL 3.3 core profile");
     make_current();
-    api_.load([](const char* name) { return reinterpret_cast<void*>(OSMesaGetProcAddress(name)); }, "osmesa");
+    api_.load([](const char* name) { return reinterpret_cast<void*>(osm().GetProcAddress(name)); }, "osmesa");
     finish_setup("osmesa");
   }
   ~OsmesaContext() override {
     if (!ctx_) return;
-    if (OSMesaGetCurrentContext() == ctx_) OSMesaMakeCurrent(nullptr, nullptr, 0, 0, 0);
-    OSMesaDestroyContext(ctx_);
+    if (osm().GetCurrentContext() == ctx_) osm().MakeCurrent(nullptr, nullptr, 0, 0, 0);
+    osm().DestroyContext(ctx_);
   }
   void release() override {
-    if (OSMesaGetCurrentContext() == ctx_) OSMesaMakeCurrent(nullptr, nullptr, 0, 0, 0);
+    if (osm().GetCurrentContext() == ctx_) osm().MakeCurrent(nullptr, nullptr, 0, 0, 0);
   }
   void make_current() override {
-    if (OSMesaGetCurrentContext() == ctx_) return;
-    if (!OSMesaMakeCurrent(ctx_, buffer_, GL_UNSIGNED_BYTE, 1, 1))
+    if (osm().GetCurrentContext() == ctx_) return;
+    if (!osm().MakeCurrent(ctx_, buffer_, GL_UNSIGNED_BYTE, 1, 1))
       throw Error("gl context (osmesa): OSMesaMakeCurrent failed");
   }
 
@@ -97,7 +173,7 @@ class OsmesaContext final : public GlContext {
 
 std::string egl_error_text() {
   char hex[16];
-  std::snprintf(hex, sizeof hex, "0x%04x", eglGetError());
+  std::snprintf(hex, sizeof hex, "0x%04x", egl().GetError());
   return std::string("EGL error ") + hex;
 }
 
@@ -105,11 +181,12 @@ class EglContext final : public GlContext {
  public:
   // hardware_only: refuse software devices (the "auto" probe).
   explicit EglContext(bool hardware_only) {
-    auto query_devices = reinterpret_cast<PFNEGLQUERYDEVICESEXTPROC>(eglGetProcAddress("eglQueryDevicesEXT"));
+    auto query_devices =
+        reinterpret_cast<PFNEGLQUERYDEVICESEXTPROC>(egl().GetProcAddress("eglQueryDevicesEXT"));
     auto query_device_string =
-        reinterpret_cast<PFNEGLQUERYDEVICESTRINGEXTPROC>(eglGetProcAddress("eglQueryDeviceStringEXT"));
+        reinterpret_cast<PFNEGLQUERYDEVICESTRINGEXTPROC>(egl().GetProcAddress("eglQueryDeviceStringEXT"));
     auto platform_display =
-        reinterpret_cast<PFNEGLGETPLATFORMDISPLAYEXTPROC>(eglGetProcAddress("eglGetPlatformDisplayEXT"));
+        reinterpret_cast<PFNEGLGETPLATFORMDISPLAYEXTPROC>(egl().GetProcAddress("eglGetPlatformDisplayEXT"));
     if (!query_devices || !platform_display)
       throw Error("gl context (egl): EGL_EXT_device_enumeration / EGL_EXT_platform_device are not available");
     EGLDeviceEXT devices[16];
@@ -129,20 +206,20 @@ class EglContext final : public GlContext {
     for (EGLDeviceEXT device : order) {
       display_ = platform_display(EGL_PLATFORM_DEVICE_EXT, device, nullptr);
       EGLint major = 0, minor = 0;
-      if (display_ == EGL_NO_DISPLAY || !eglInitialize(display_, &major, &minor)) {
+      if (display_ == EGL_NO_DISPLAY || !egl().Initialize(display_, &major, &minor)) {
         why = "eglInitialize failed (" + egl_error_text() + ")";
         display_ = EGL_NO_DISPLAY;
         continue;
       }
-      if (!eglBindAPI(EGL_OPENGL_API)) {
-        why = "eglBindAPI(EGL_OPENGL_API) failed (" + egl_error_text() + ")";
+      if (!egl().BindAPI(EGL_OPENGL_API)) {
+        why = "egl().BindAPI(EGL_OPENGL_API) failed (" + egl_error_text() + ")";
         display_ = EGL_NO_DISPLAY;
         continue;
       }
       const EGLint config_attribs[] = {EGL_RENDERABLE_TYPE, EGL_OPENGL_BIT, EGL_NONE};
       EGLConfig config = nullptr;
       EGLint configs = 0;
-      eglChooseConfig(display_, config_attribs, &config, 1, &configs);
+      egl().ChooseConfig(display_, config_attribs, &config, 1, &configs);
       const EGLint context_attribs[] = {EGL_CONTEXT_MAJOR_VERSION,
                                         3,
                                         EGL_CONTEXT_MINOR_VERSION,
@@ -150,8 +227,8 @@ class EglContext final : public GlContext {
                                         EGL_CONTEXT_OPENGL_PROFILE_MASK,
                                         EGL_CONTEXT_OPENGL_CORE_PROFILE_BIT,
                                         EGL_NONE};
-      context_ = eglCreateContext(display_, configs > 0 ? config : EGL_NO_CONFIG_KHR, EGL_NO_CONTEXT,
-                                  context_attribs);
+      context_ = egl().CreateContext(display_, configs > 0 ? config : EGL_NO_CONFIG_KHR, EGL_NO_CONTEXT,
+                                     context_attribs);
       if (context_ == EGL_NO_CONTEXT) {
         why = "eglCreateContext (OpenGL 3.3 core) failed (" + egl_error_text() + ")";
         display_ = EGL_NO_DISPLAY;
@@ -162,7 +239,7 @@ class EglContext final : public GlContext {
     if (context_ == EGL_NO_CONTEXT) throw Error("gl context (egl): " + why);
     try {
       make_current();
-      api_.load([](const char* name) { return reinterpret_cast<void*>(eglGetProcAddress(name)); }, "egl");
+      api_.load([](const char* name) { return reinterpret_cast<void*>(egl().GetProcAddress(name)); }, "egl");
       finish_setup("egl");
     } catch (...) {
       destroy();
@@ -173,18 +250,18 @@ class EglContext final : public GlContext {
   // by every context on it, and eglTerminate is not reference-counted.
   ~EglContext() override { destroy(); }
   void release() override {
-    if (eglGetCurrentContext() == context_)
-      eglMakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT);
+    if (egl().GetCurrentContext() == context_)
+      egl().MakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT);
   }
   void destroy() {
     if (display_ == EGL_NO_DISPLAY || context_ == EGL_NO_CONTEXT) return;
     release();
-    eglDestroyContext(display_, context_);
+    egl().DestroyContext(display_, context_);
     context_ = EGL_NO_CONTEXT;
   }
   void make_current() override {
-    if (eglGetCurrentContext() == context_) return;
-    if (!eglMakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, context_))
+    if (egl().GetCurrentContext() == context_) return;
+    if (!egl().MakeCurrent(display_, EGL_NO_SURFACE, EGL_NO_SURFACE, context_))
       throw Error("gl context (egl): eglMakeCurrent without a surface failed (" + egl_error_text() + ")");
   }
 

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdio>
 #include <map>
+#include <optional>
 #include <string>
 #include <tuple>
 #include <vector>
@@ -18,6 +19,7 @@
 #include "core/scene.h"
 #include "gl/gl_renderer.h"
 #include "pipeline/pipeline.h"
+#include "reference/analytic.h"
 #include "reference/exact_caster.h"
 #include "reference/trilinear.h"
 
@@ -44,6 +46,7 @@ struct Case {
   Imager imager;  // its size is replaced per --sizes
   Pose pose;
   std::string transgraph;
+  std::optional<EllipsoidPhantom> phantom;  // golden cases: the closed form the voxels sample
 };
 
 Imager resized(Imager im, int n) {
@@ -137,6 +140,7 @@ std::vector<Case> load_cases(const GlBenchOptions& o) {
       c.mu = std::move(*d.mu);
       c.imager = scene.imagers.front();
       c.pose = scene.poses.front();
+      c.phantom = make_phantom(scene.volume);
       out.push_back(std::move(c));
     }
   }
@@ -376,7 +380,7 @@ void run_gl_bench(const GlBenchOptions& o) {
 
 // Derivative images by central differences (seed 4.4.1) against the analytic trilinear ones, by step.
 struct DerivOptions {
-  std::string data, out = "out/bench", context = "osmesa";
+  std::string data, out = "out/bench", context = "osmesa", golden = "golden/scenes";
   int size = 256;
 };
 
@@ -384,23 +388,47 @@ void run_gl_derivative_bench(const DerivOptions& o) {
   bench::make_output_folder(o.out);
   GlBenchOptions go;
   go.data = o.data;
-  go.cases = {"pelvis", "chest"};
+  go.cases = {"pelvis", "chest", "golden"};
+  go.golden = o.golden;
   std::vector<Case> cases = load_cases(go);
   bench::Csv csv(
-      "ct,accumulator,slices_per_voxel,translation_step_mm,rotation_step_deg,worst_rel_rms,tx,ty,tz,rx,ry,"
-      "rz");
+      "ct,reference,accumulator,slices_per_voxel,translation_step_mm,rotation_step_deg,worst_rel_rms,tx,ty,"
+      "tz,rx,"
+      "ry,rz");
   std::vector<Series> plot;
   for (Case& c : cases) {
-    const TrilinearIntegrator tri(c.mu);
+    if (c.pose.parameterization != PoseParameterization::Euler) continue;
     const Imager im = resized(c.imager, o.size);
     RenderRequest req;
     req.derivatives = true;
-    const Image ref = tri.render(im, c.pose, req);
+    // References: the analytic derivatives of the trilinear field, and for the golden phantom cases also
+    // those of the closed-form phantom the voxels sample.
+    std::vector<std::pair<std::string, Image>> refs;
+    refs.emplace_back("trilinear", TrilinearIntegrator(c.mu).render(im, c.pose, req));
+    if (c.phantom) {
+      refs.emplace_back("analytic", AnalyticRenderer(*c.phantom).render(im, c.pose, req));
+      // The floor: the voxels' own exact derivatives against the closed form (edges of the ellipsoids,
+      // where the analytic derivative is singular, dominate).
+      csv.cell(c.name).cell("analytic").cell("trilinear").cell(0).number(NAN).number(NAN);
+      double worst = 0;
+      std::vector<double> per;
+      for (const auto& p : c.pose.parameter_names()) {
+        per.push_back(errors(refs[0].second.channel("dU/d" + p), refs[1].second.channel("dU/d" + p)).rms);
+        worst = std::max(worst, per.back());
+      }
+      csv.number(worst);
+      for (double e : per) csv.number(e);
+      csv.end_row();
+      std::printf("%-40s trilinear (the voxels' exact derivatives) vs analytic: worst relative RMS %.3e\n",
+                  c.name.c_str(), worst);
+    }
     for (const char* acc : {"float32", "0-4-4"})
       for (int spv : {1, 2}) {
-        Series s;
-        s.label = c.tag + " " + acc + " x" + std::to_string(spv);
-        s.lines = true;
+        std::vector<Series> series(refs.size());
+        for (size_t k = 0; k < refs.size(); ++k) {
+          series[k].label = c.tag + " " + acc + " x" + std::to_string(spv) + " vs " + refs[k].first;
+          series[k].lines = true;
+        }
         for (double h : {0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0}) {
           GlSettings g;
           g.context = o.context;
@@ -410,29 +438,31 @@ void run_gl_derivative_bench(const DerivOptions& o) {
           g.step_rotation_deg = h / 2;
           const GlRenderer r(c.mu, g);
           const Image img = r.render(im, c.pose, req);
-          csv.cell(c.name).cell(acc).cell(spv).number(h).number(h / 2);
-          double worst = 0;
-          std::vector<double> per;
-          for (const auto& p : c.pose.parameter_names()) {
-            const Errors e = errors(img.channel("dU/d" + p), ref.channel("dU/d" + p));
-            per.push_back(e.rms);
-            worst = std::max(worst, e.rms);
+          for (size_t k = 0; k < refs.size(); ++k) {
+            csv.cell(c.name).cell(refs[k].first).cell(acc).cell(spv).number(h).number(h / 2);
+            double worst = 0;
+            std::vector<double> per;
+            for (const auto& p : c.pose.parameter_names()) {
+              const Errors e = errors(img.channel("dU/d" + p), refs[k].second.channel("dU/d" + p));
+              per.push_back(e.rms);
+              worst = std::max(worst, e.rms);
+            }
+            csv.number(worst);
+            for (double e : per) csv.number(e);
+            csv.end_row();
+            series[k].x.push_back(h);
+            series[k].y.push_back(worst);
+            series[k].point_labels.push_back("");
+            std::printf("%-40s %-8s x%d  step %.3g mm / %.3g deg: worst dU relative RMS vs %s %.3e\n",
+                        c.name.c_str(), acc, spv, h, h / 2, refs[k].first.c_str(), worst);
           }
-          csv.number(worst);
-          for (double e : per) csv.number(e);
-          csv.end_row();
-          s.x.push_back(h);
-          s.y.push_back(worst);
-          s.point_labels.push_back("");
-          std::printf("%-24s %-8s x%d  step %.3g mm / %.3g deg: worst dU relative RMS %.3e\n", c.name.c_str(),
-                      acc, spv, h, h / 2, worst);
         }
-        plot.push_back(s);
+        for (auto& sr : series) plot.push_back(sr);
       }
   }
   csv.write(fs::path(o.out) / "bench_gl_derivatives.csv");
   write_plot_png(fs::path(o.out) / "bench_gl_derivatives_vs_step.png",
-                 "gl: central-difference derivative images vs analytic trilinear",
+                 "gl: central-difference derivative images vs analytic ones",
                  "translation step (mm; rotation step = half, deg)",
                  "worst relative RMS over the 6 parameters", plot, true, true);
   std::printf("wrote %s/bench_gl_derivatives.csv and bench_gl_derivatives_vs_step.png\n", o.out.c_str());
@@ -471,6 +501,7 @@ void add_bench_gl_command(CLI::App* bench, Common& common) {
   auto* d = bench->add_subcommand("gl-derivatives",
                                   "OpenGL derivative images by central differences: error vs step");
   d->add_option("--data", dopt->data, "folder with the shared CTs");
+  d->add_option("--golden", dopt->golden, "folder of the golden scenes")->capture_default_str();
   d->add_option("--size", dopt->size, "detector N")->capture_default_str();
   d->add_option("--context", dopt->context, "osmesa, egl or auto")->capture_default_str();
   d->add_option("--out", dopt->out, "output folder")->capture_default_str();
