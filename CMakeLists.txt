@@ -15,6 +15,9 @@ set(DRRLAB_DATA_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../shared/data" CACHE PATH
     "Folder holding the real CT scans used by data tests and benchmarks")
 
 include(cmake/Dependencies.cmake)
+# Executables record only the shared libraries they use: a test that never calls the registration
+# metrics does not load OpenCV (each library costs every process start).
+add_link_options(LINKER:--as-needed)
 include(cmake/Warnings.cmake)
 
 # Generated version header (written into every EXR and golden manifest).

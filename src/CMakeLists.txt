@@ -22,6 +22,7 @@ add_library(drrlab_core
   core/gradient_check.cpp
   pipeline/pipeline.cpp
   pipeline/golden.cpp
+  registration/metrics.cpp
 )
 add_library(drrlab::core ALIAS drrlab_core)
 # Includes name their module: "core/volume.h", "pipeline/pipeline.h" (root src/), and
@@ -32,4 +33,6 @@ target_include_directories(drrlab_core PUBLIC
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/generated>)
 target_link_libraries(drrlab_core
   PUBLIC Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json drrlab::fp
-  PRIVATE OpenEXR::OpenEXR PNG::PNG ZLIB::ZLIB drrlab::warnings)
+  PRIVATE OpenEXR::OpenEXR PNG::PNG ZLIB::ZLIB drrlab::warnings opencv_core opencv_imgproc)
+# The registration metrics' box filters (src/registration/) use OpenCV's imgproc.
+target_include_directories(drrlab_core PRIVATE ${OpenCV_INCLUDE_DIRS})

@@ -4,6 +4,7 @@
 //   core        src/core/             imaging model, volumes, images, scenes, renderer interface
 //                                     and registry, phantoms, shared utilities
 //   pipeline    src/pipeline/         scene -> renders via the registry; golden files
+//   registration src/registration/    similarity metrics and their pose gradients
 //   reference   reference/            golden producers (exact, trilinear, sampled, analytic)
 //   oracle      reference/oracle/     the float64 Siddon test oracle
 //   transgraph  reference/transgraph/ the Transgraph, built by the golden producers
@@ -31,6 +32,7 @@ std::string layer_of(const std::string& module_path) {
   if (module_path == "drrlab/version.h") return "generated";
   static const std::pair<const char*, const char*> kPrefixes[] = {{"core/", "core"},
                                                                   {"pipeline/", "pipeline"},
+                                                                  {"registration/", "registration"},
                                                                   {"app/", "app"},
                                                                   {"reference/oracle/", "oracle"},
                                                                   {"reference/transgraph/", "transgraph"},
@@ -50,12 +52,15 @@ const std::map<std::string, std::set<std::string>>& allowed() {
   static const std::map<std::string, std::set<std::string>> kAllowed = {
       {"core", {"core", "generated"}},
       {"pipeline", {"core", "pipeline", "generated"}},
+      {"registration", {"core", "registration", "generated"}},
       {"reference", {"core", "reference", "generated"}},
       {"oracle", {"core", "oracle", "generated"}},
       {"transgraph", {"core", "reference", "transgraph", "generated"}},
       {"gl", {"core", "gl", "generated"}},
       {"calib", {"core", "calib", "generated"}},
-      {"app", {"core", "pipeline", "reference", "oracle", "transgraph", "gl", "calib", "app", "generated"}},
+      {"app",
+       {"core", "pipeline", "registration", "reference", "oracle", "transgraph", "gl", "calib", "app",
+        "generated"}},
   };
   return kAllowed;
 }

@@ -10,6 +10,7 @@ add_executable(drrlab
   bench/bench_util.cpp
   bench/cmd_bench.cpp
   bench/cmd_bench_smooth.cpp
+  bench/cmd_bench_metrics.cpp
   $<$<BOOL:${DRRLAB_WITH_GL}>:bench/cmd_bench_gl.cpp>
   bench/cmd_bench_transgraph.cpp
   bench/plastimatch.cpp

@@ -21,8 +21,10 @@ void add_compare_command(CLI::App& app, Common& common);
 void add_bench_command(CLI::App& app, Common& common);
 void add_golden_command(CLI::App& app, Common& common);
 void add_transgraph_command(CLI::App& app, Common& common);
-void add_bench_smooth_command(CLI::App* bench, Common& common);      // drrlab bench smooth
-void add_bench_gl_command(CLI::App* bench, Common& common);          // drrlab bench gl, gl-derivatives
+void add_bench_smooth_command(CLI::App* bench, Common& common);  // drrlab bench smooth
+void add_bench_gl_command(CLI::App* bench, Common& common);
+void add_bench_metrics_command(
+    CLI::App* bench, Common& common);  // drrlab bench metrics          // drrlab bench gl, gl-derivatives
 void add_bench_transgraph_command(CLI::App* bench, Common& common);  // drrlab bench transgraph
 
 // Applies --threads and --quiet for the duration of a command.

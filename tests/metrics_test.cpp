@@ -1,0 +1,219 @@
+// Tests of the registration similarity metrics (src/registration/metrics.h, seed 2.2): the invariances
+// that define them (NC to a linear intensity change, SLNC to a slowly varying one), flat windows that
+// give defined values, their analytic gradients through derivative images against Richardson central
+// differences (synthetic images, masks, every metric and window), end to end with the trilinear
+// renderer's derivative channels (the 1e-6), and bad input.
+#include "registration/metrics.h"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "core/error.h"
+#include "core/gradient_check.h"
+#include "reference/trilinear.h"
+#include "tests/test_util.h"
+
+namespace drrlab::registration {
+namespace {
+
+constexpr int kW = 40, kH = 32;
+
+// A smooth random image: a few Gaussian blobs on a ramp.
+std::vector<double> smooth_image(std::mt19937_64& rng, int w = kW, int h = kH) {
+  std::uniform_real_distribution<double> u(0, 1);
+  std::vector<double> img(static_cast<size_t>(w) * h);
+  double cx[4], cy[4], s[4], a[4];
+  for (int k = 0; k < 4; ++k) cx[k] = u(rng) * w, cy[k] = u(rng) * h, s[k] = 3 + 6 * u(rng), a[k] = u(rng) - 0.3;
+  const double gx = u(rng) * 0.02, gy = u(rng) * 0.02;
+  for (int r = 0; r < h; ++r)
+    for (int c = 0; c < w; ++c) {
+      double v = 1.0 + gx * c + gy * r;
+      for (int k = 0; k < 4; ++k)
+        v += a[k] * std::exp(-((c - cx[k]) * (c - cx[k]) + (r - cy[k]) * (r - cy[k])) / (2 * s[k] * s[k]));
+      img[static_cast<size_t>(r) * w + c] = v;
+    }
+  return img;
+}
+
+MetricOptions opt(MetricKind k, int window = 11) {
+  MetricOptions o;
+  o.kind = k;
+  o.window = window;
+  return o;
+}
+
+TEST(Metrics, NcIsInvariantToLinearIntensityChanges) {
+  std::mt19937_64 rng(1);
+  const auto x = smooth_image(rng);
+  std::vector<double> y(x.size()), z(x.size());
+  for (size_t p = 0; p < x.size(); ++p) y[p] = 3.5 * x[p] - 2.0, z[p] = -0.5 * x[p] + 7;
+  const Similarity nc(opt(MetricKind::kNC), x, kW, kH);
+  EXPECT_NEAR(nc.evaluate(y), 1.0, 1e-10);  // cancellation in the one-pass sums
+  EXPECT_NEAR(nc.evaluate(z), -1.0, 1e-10);
+  for (MetricKind k : {MetricKind::kSLNC, MetricKind::kVLNC}) {
+    const Similarity s(opt(k, 7), x, kW, kH);
+    EXPECT_NEAR(s.evaluate(y), 1.0, 1e-9) << to_string(k);
+  }
+}
+
+TEST(Metrics, SlncToleratesASlowlyVaryingBiasThatNcDoesNot) {
+  // Eq. 2.23: I = W(p) I + B(p) with W and B slowly varying (seed fig. 2.8-2.9).
+  // An image with structure at the scale of the windows (many small blobs), as anatomy has.
+  std::mt19937_64 rng(2);
+  std::uniform_real_distribution<double> u(0, 1);
+  std::vector<double> x(64 * 64, 1.0);
+  for (int b = 0; b < 120; ++b) {
+    const double cx = 64 * u(rng), cy = 64 * u(rng), sg = 1.0 + 1.5 * u(rng), a = u(rng);
+    for (int r = 0; r < 64; ++r)
+      for (int c = 0; c < 64; ++c)
+        x[static_cast<size_t>(r) * 64 + c] += a * std::exp(-((c - cx) * (c - cx) + (r - cy) * (r - cy)) / (2 * sg * sg));
+  }
+  std::vector<double> y(x.size());
+  for (int r = 0; r < 64; ++r)
+    for (int c = 0; c < 64; ++c) {
+      const size_t p = static_cast<size_t>(r) * 64 + c;
+      y[p] = (1.0 + 0.6 * c / 63.0) * x[p] + 0.8 * r / 63.0;
+    }
+  const double nc = Similarity(opt(MetricKind::kNC), x, 64, 64).evaluate(y);
+  const double slnc = Similarity(opt(MetricKind::kSLNC, 7), x, 64, 64).evaluate(y);
+  std::printf("biased image: NC %.6f, SLNC %.6f\n", nc, slnc);
+  // Measured: NC 0.78, SLNC 0.976 (7 x 7 windows: the bias still varies by 7 % across one).
+  EXPECT_GT(slnc, 0.95);
+  EXPECT_LT(nc, slnc - 0.1);
+}
+
+TEST(Metrics, FlatWindowsAreDefined) {
+  // The measured image is flat on its left half, the DRR flat on its bottom half: no NaN, values in
+  // [-1, 1], NC = 0 where a window is flat.
+  std::mt19937_64 rng(3);
+  auto x = smooth_image(rng);
+  auto y = smooth_image(rng);
+  for (int r = 0; r < kH; ++r)
+    for (int c = 0; c < kW; ++c) {
+      if (c < kW / 2) x[static_cast<size_t>(r) * kW + c] = 2.0;
+      if (r >= kH / 2) y[static_cast<size_t>(r) * kW + c] = 0.0;
+    }
+  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC}) {
+    const Similarity s(opt(k, 7), x, kW, kH);
+    std::vector<double> w;
+    const double v = s.evaluate(y, {}, nullptr, &w);
+    EXPECT_TRUE(std::isfinite(v)) << to_string(k);
+    EXPECT_LE(std::abs(v), 1.0) << to_string(k);
+    for (double g : w) ASSERT_TRUE(std::isfinite(g)) << to_string(k);
+  }
+  // Both flat everywhere: 0.
+  const std::vector<double> flat(x.size(), 1.0);
+  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC})
+    EXPECT_EQ(Similarity(opt(k, 7), flat, kW, kH).evaluate(flat), 0.0) << to_string(k);
+}
+
+// y(gamma) = y0 + sum_k gamma_k D_k + 1/2 sum_k gamma_k^2 E_k: dy/dgamma_k = D_k + gamma_k E_k.
+struct SyntheticDrr {
+  std::vector<double> y0;
+  std::vector<std::vector<double>> D, E;
+  std::vector<double> at(const std::vector<double>& g) const {
+    std::vector<double> y = y0;
+    for (size_t k = 0; k < g.size(); ++k)
+      for (size_t p = 0; p < y.size(); ++p) y[p] += g[k] * D[k][p] + 0.5 * g[k] * g[k] * E[k][p];
+    return y;
+  }
+  std::vector<std::vector<double>> derivatives(const std::vector<double>& g) const {
+    std::vector<std::vector<double>> d(g.size(), std::vector<double>(y0.size()));
+    for (size_t k = 0; k < g.size(); ++k)
+      for (size_t p = 0; p < y0.size(); ++p) d[k][p] = D[k][p] + g[k] * E[k][p];
+    return d;
+  }
+};
+
+TEST(Metrics, AnalyticGradientsMatchRichardsonDifferences) {
+  std::mt19937_64 rng(4);
+  SyntheticDrr drr;
+  drr.y0 = smooth_image(rng);
+  for (int k = 0; k < 6; ++k) drr.D.push_back(smooth_image(rng)), drr.E.push_back(smooth_image(rng));
+  const auto x = smooth_image(rng);
+  std::vector<uint8_t> mask(x.size(), 1);
+  for (int r = 5; r < 14; ++r)
+    for (int c = 8; c < 20; ++c) mask[static_cast<size_t>(r) * kW + c] = 0;  // a hole
+  const std::vector<double> g0 = {0.1, -0.2, 0.05, 0.3, -0.1, 0.2};
+  for (bool masked : {false, true})
+    for (auto [kind, window] : {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kSLNC, 11},
+                                {MetricKind::kVLNC, 7}, {MetricKind::kVLNC, 11}}) {
+      const Similarity s(opt(kind, window), x, kW, kH, masked ? mask : std::vector<uint8_t>{});
+      const auto d = drr.derivatives(g0);
+      std::vector<const std::vector<double>*> dp;
+      for (const auto& v : d) dp.push_back(&v);
+      std::vector<double> grad;
+      s.evaluate(drr.at(g0), dp, &grad);
+      GradientCheckOptions o;
+      o.label = to_string(kind) + " w" + std::to_string(window) + (masked ? " masked" : "");
+      const auto report = check_scalar_gradient([&](const std::vector<double>& g) { return s.evaluate(drr.at(g)); },
+                                                g0, std::vector<double>(6, 1e-2), grad, o);
+      for (size_t k = 0; k < 6; ++k) EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
+    }
+}
+
+TEST(Metrics, GradientThroughTrilinearDerivativeChannelsWithinOnePpm) {
+  // End to end: the metric of a trilinear DRR against an image of the same volume at another pose;
+  // its gradient from the 6 derivative channels against Richardson differences of the metric of DRRs.
+  const int64_t n = 24;
+  Volume v;
+  v.dims = {n, n, n};
+  v.spacing_mm = Eigen::Vector3d(4, 4, 4);
+  v.origin_mm = Eigen::Vector3d::Constant(-46);
+  v.data.resize(static_cast<size_t>(n * n * n));
+  for (int64_t k = 0; k < n; ++k)
+    for (int64_t j = 0; j < n; ++j)
+      for (int64_t i = 0; i < n; ++i) {
+        const double dx = i - 10.0, dy = j - 12.5, dz = k - 13.0;
+        v.data[static_cast<size_t>(i + n * (j + n * k))] =
+            static_cast<float>(0.02 * std::exp(-(dx * dx + dy * dy + dz * dz) / 40.0) +
+                               0.01 * std::exp(-((dx - 5) * (dx - 5) + dz * dz) / 10.0));
+      }
+  const TrilinearIntegrator tri(v);
+  const Imager im = test::ap_imager(32, 28, 2.0);  // sees the central part: no flat window
+  const Pose truth = test::euler_pose({1.0, 0.5, -1.0, 2.0, -1.0, 3.0});
+  const auto measured = tri.render(im, truth, {}).channel("U");
+  const Pose at = test::euler_pose({0.3, -0.4, 0.2, 0.5, 0.8, -0.6});
+  RenderRequest req;
+  req.derivatives = true;
+  const Image drr = tri.render(im, at, req);
+  for (auto [kind, window] : {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kVLNC, 7}}) {
+    const Similarity s(opt(kind, window), measured, im.cols, im.rows);
+    std::vector<const std::vector<double>*> d;
+    for (const auto& p : at.parameter_names()) d.push_back(&drr.channel("dU/d" + p));
+    std::vector<double> grad;
+    s.evaluate(drr.channel("U"), d, &grad);
+    auto f = [&](const std::vector<double>& values) {
+      Pose p = at;
+      p.values = values;
+      return s.evaluate(tri.render(im, p, {}).channel("U"));
+    };
+    GradientCheckOptions o;
+    o.label = to_string(kind) + " through trilinear";
+    o.names = at.parameter_names();
+    const auto report = check_scalar_gradient(f, at.values, test::pose_steps(at, 1e-3, 1e-3, 0.0), grad, o);
+    std::printf("%s", report.to_string().c_str());
+    for (size_t k = 0; k < 6; ++k) EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
+  }
+}
+
+TEST(Metrics, BadInputIsOneLineNamingTheProblem) {
+  std::mt19937_64 rng(5);
+  const auto x = smooth_image(rng);
+  test::expect_error([&] { Similarity(opt(MetricKind::kSLNC, 8), x, kW, kH, {}, "a.exr"); },
+                     {"a.exr", "registration.window", "odd"});
+  test::expect_error([&] { Similarity(opt(MetricKind::kSLNC, 41), x, kW, kH, {}, "a.exr"); },
+                     {"a.exr", "larger than the image"});
+  test::expect_error([&] { Similarity(opt(MetricKind::kNC), x, kW + 1, kH, {}, "a.exr"); }, {"a.exr", "values for"});
+  auto bad = x;
+  bad[77] = std::nan("");
+  test::expect_error([&] { Similarity(opt(MetricKind::kNC), bad, kW, kH, {}, "a.exr"); }, {"a.exr", "non-finite", "(37, 1)"});
+  test::expect_error([&] { Similarity(opt(MetricKind::kSLNC, 7), x, kW, kH, std::vector<uint8_t>(x.size(), 0), "a.exr"); },
+                     {"a.exr", "no window"});
+  test::expect_error([] { parse_metric("mi", "s.json: registration.metric"); }, {"registration.metric", "mi", "slnc"});
+}
+
+}  // namespace
+}  // namespace drrlab::registration
