@@ -25,7 +25,8 @@ std::vector<double> smooth_image(std::mt19937_64& rng, int w = kW, int h = kH) {
   std::uniform_real_distribution<double> u(0, 1);
   std::vector<double> img(static_cast<size_t>(w) * h);
   double cx[4], cy[4], s[4], a[4];
-  for (int k = 0; k < 4; ++k) cx[k] = u(rng) * w, cy[k] = u(rng) * h, s[k] = 3 + 6 * u(rng), a[k] = u(rng) - 0.3;
+  for (int k = 0; k < 4; ++k)
+    cx[k] = u(rng) * w, cy[k] = u(rng) * h, s[k] = 3 + 6 * u(rng), a[k] = u(rng) - 0.3;
   const double gx = u(rng) * 0.02, gy = u(rng) * 0.02;
   for (int r = 0; r < h; ++r)
     for (int c = 0; c < w; ++c) {
@@ -68,7 +69,8 @@ TEST(Metrics, SlncToleratesASlowlyVaryingBiasThatNcDoesNot) {
     const double cx = 64 * u(rng), cy = 64 * u(rng), sg = 1.0 + 1.5 * u(rng), a = u(rng);
     for (int r = 0; r < 64; ++r)
       for (int c = 0; c < 64; ++c)
-        x[static_cast<size_t>(r) * 64 + c] += a * std::exp(-((c - cx) * (c - cx) + (r - cy) * (r - cy)) / (2 * sg * sg));
+        x[static_cast<size_t>(r) * 64 + c] +=
+            a * std::exp(-((c - cx) * (c - cx) + (r - cy) * (r - cy)) / (2 * sg * sg));
   }
   std::vector<double> y(x.size());
   for (int r = 0; r < 64; ++r)
@@ -138,8 +140,11 @@ TEST(Metrics, AnalyticGradientsMatchRichardsonDifferences) {
     for (int c = 8; c < 20; ++c) mask[static_cast<size_t>(r) * kW + c] = 0;  // a hole
   const std::vector<double> g0 = {0.1, -0.2, 0.05, 0.3, -0.1, 0.2};
   for (bool masked : {false, true})
-    for (auto [kind, window] : {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kSLNC, 11},
-                                {MetricKind::kVLNC, 7}, {MetricKind::kVLNC, 11}}) {
+    for (auto [kind, window] : {std::pair{MetricKind::kNC, 0},
+                                {MetricKind::kSLNC, 7},
+                                {MetricKind::kSLNC, 11},
+                                {MetricKind::kVLNC, 7},
+                                {MetricKind::kVLNC, 11}}) {
       const Similarity s(opt(kind, window), x, kW, kH, masked ? mask : std::vector<uint8_t>{});
       const auto d = drr.derivatives(g0);
       std::vector<const std::vector<double>*> dp;
@@ -148,8 +153,9 @@ TEST(Metrics, AnalyticGradientsMatchRichardsonDifferences) {
       s.evaluate(drr.at(g0), dp, &grad);
       GradientCheckOptions o;
       o.label = to_string(kind) + " w" + std::to_string(window) + (masked ? " masked" : "");
-      const auto report = check_scalar_gradient([&](const std::vector<double>& g) { return s.evaluate(drr.at(g)); },
-                                                g0, std::vector<double>(6, 1e-2), grad, o);
+      const auto report =
+          check_scalar_gradient([&](const std::vector<double>& g) { return s.evaluate(drr.at(g)); }, g0,
+                                std::vector<double>(6, 1e-2), grad, o);
       for (size_t k = 0; k < 6; ++k) EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
     }
 }
@@ -179,7 +185,8 @@ TEST(Metrics, GradientThroughTrilinearDerivativeChannelsWithinOnePpm) {
   RenderRequest req;
   req.derivatives = true;
   const Image drr = tri.render(im, at, req);
-  for (auto [kind, window] : {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kVLNC, 7}}) {
+  for (auto [kind, window] :
+       {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kVLNC, 7}}) {
     const Similarity s(opt(kind, window), measured, im.cols, im.rows);
     std::vector<const std::vector<double>*> d;
     for (const auto& p : at.parameter_names()) d.push_back(&drr.channel("dU/d" + p));
@@ -206,13 +213,17 @@ TEST(Metrics, BadInputIsOneLineNamingTheProblem) {
                      {"a.exr", "registration.window", "odd"});
   test::expect_error([&] { Similarity(opt(MetricKind::kSLNC, 41), x, kW, kH, {}, "a.exr"); },
                      {"a.exr", "larger than the image"});
-  test::expect_error([&] { Similarity(opt(MetricKind::kNC), x, kW + 1, kH, {}, "a.exr"); }, {"a.exr", "values for"});
+  test::expect_error([&] { Similarity(opt(MetricKind::kNC), x, kW + 1, kH, {}, "a.exr"); },
+                     {"a.exr", "values for"});
   auto bad = x;
   bad[77] = std::nan("");
-  test::expect_error([&] { Similarity(opt(MetricKind::kNC), bad, kW, kH, {}, "a.exr"); }, {"a.exr", "non-finite", "(37, 1)"});
-  test::expect_error([&] { Similarity(opt(MetricKind::kSLNC, 7), x, kW, kH, std::vector<uint8_t>(x.size(), 0), "a.exr"); },
-                     {"a.exr", "no window"});
-  test::expect_error([] { parse_metric("mi", "s.json: registration.metric"); }, {"registration.metric", "mi", "slnc"});
+  test::expect_error([&] { Similarity(opt(MetricKind::kNC), bad, kW, kH, {}, "a.exr"); },
+                     {"a.exr", "non-finite", "(37, 1)"});
+  test::expect_error(
+      [&] { Similarity(opt(MetricKind::kSLNC, 7), x, kW, kH, std::vector<uint8_t>(x.size(), 0), "a.exr"); },
+      {"a.exr", "no window"});
+  test::expect_error([] { parse_metric("mi", "s.json: registration.metric"); },
+                     {"registration.metric", "mi", "slnc"});
 }
 
 }  // namespace

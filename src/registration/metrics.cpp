@@ -64,8 +64,8 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
   if (!mask_.empty() && mask_.size() != n) throw Error(what + ": the mask does not match the image size");
   for (size_t p = 0; p < n; ++p)
     if (!std::isfinite(x_[p]))
-      throw Error(what + ": the measured image has a non-finite pixel at (" + std::to_string(p % width) + ", " +
-                  std::to_string(p / width) + ")");
+      throw Error(what + ": the measured image has a non-finite pixel at (" + std::to_string(p % width) +
+                  ", " + std::to_string(p / width) + ")");
   const bool masked = !mask_.empty();
   if (options_.kind == MetricKind::kNC) {
     double sxx = 0;
@@ -77,7 +77,8 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
     return;
   }
   const int w = options_.window;
-  if (w < 3 || w % 2 == 0) throw Error(what + ": registration.window: must be odd and >= 3, got " + std::to_string(w));
+  if (w < 3 || w % 2 == 0)
+    throw Error(what + ": registration.window: must be odd and >= 3, got " + std::to_string(w));
   if (w > width || w > height)
     throw Error(what + ": registration.window: " + std::to_string(w) + " is larger than the image (" +
                 std::to_string(width) + " x " + std::to_string(height) + ")");
@@ -97,8 +98,9 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
       in_q_[p] = 1;
       ++terms_;
     }
-  if (terms_ == 0) throw Error(what + ": no window of " + std::to_string(w) + " x " + std::to_string(w) +
-                               " pixels lies inside the image and the mask");
+  if (terms_ == 0)
+    throw Error(what + ": no window of " + std::to_string(w) + " x " + std::to_string(w) +
+                " pixels lies inside the image and the mask");
   std::vector<double> xx(n);
   for (size_t p = 0; p < n; ++p) xx[p] = x_[p] * x_[p];
   sx_ = box(x_, width, height, w);
@@ -107,7 +109,8 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
   floor_x_ = flat_floor(x_, N);
 }
 
-double Similarity::evaluate(const std::vector<double>& y, const std::vector<const std::vector<double>*>& derivatives,
+double Similarity::evaluate(const std::vector<double>& y,
+                            const std::vector<const std::vector<double>*>& derivatives,
                             std::vector<double>* gradient, std::vector<double>* weights) const {
   const size_t n = x_.size();
   DRRLAB_CHECK(y.size() == n, "DRR size differs from the measured image");

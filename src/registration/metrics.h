@@ -57,7 +57,8 @@ class Similarity {
   // 4 KiB, more than the arithmetic); use one Similarity per thread.
   // With `derivatives` (one image per pose parameter, dy/dgamma_n) and `gradient` non-null, also
   // gradient[n] = dM/dgamma_n. With `weights` non-null, the derivative image g_p = dM/dy_p.
-  double evaluate(const std::vector<double>& drr, const std::vector<const std::vector<double>*>& derivatives = {},
+  double evaluate(const std::vector<double>& drr,
+                  const std::vector<const std::vector<double>*>& derivatives = {},
                   std::vector<double>* gradient = nullptr, std::vector<double>* weights = nullptr) const;
 
   const MetricOptions& options() const { return options_; }
@@ -71,10 +72,10 @@ class Similarity {
   int width_ = 0, height_ = 0;
   std::vector<double> x_;
   std::vector<uint8_t> mask_;
-  std::vector<uint8_t> in_q_;           // per pixel: its window is in Q (SLNC, VLNC)
-  std::vector<double> sx_, vx_;         // per window: sum x and vx (SLNC, VLNC)
-  double Sx_ = 0, vx_total_ = 0;        // NC
-  double floor_x_ = 0;                  // the flat floor of the measured image's variance
+  std::vector<uint8_t> in_q_;     // per pixel: its window is in Q (SLNC, VLNC)
+  std::vector<double> sx_, vx_;   // per window: sum x and vx (SLNC, VLNC)
+  double Sx_ = 0, vx_total_ = 0;  // NC
+  double floor_x_ = 0;            // the flat floor of the measured image's variance
   int64_t terms_ = 0;
   struct Workspace {
     std::vector<double> yy, xy, sy, vy, cov, a, am, b, bm, alpha, beta, A, AM, B, BM, g;

@@ -27,7 +27,8 @@ void run_metrics_bench(const MetricsBenchOptions& o) {
   bench::make_output_folder(o.out);
   const fs::path data = bench::data_folder(o.data);
   bench::Csv csv("ct,metric,window,size,us_value,us_value_and_gradient");
-  std::printf("%-24s %-6s %6s %12s %22s\n", "ct", "metric", "window", "value (us)", "value + 6 gradients (us)");
+  std::printf("%-24s %-6s %6s %12s %22s\n", "ct", "metric", "window", "value (us)",
+              "value + 6 gradients (us)");
   for (const char* file : bench::kSharedCts) {
     bench::require_shared_ct(data / file);
     const Volume mu = bench::read_ct_mu(data / file);
@@ -43,8 +44,12 @@ void run_metrics_bench(const MetricsBenchOptions& o) {
     const Image drr = tri.render(im, at, req);
     std::vector<const std::vector<double>*> d;
     for (const auto& p : at.parameter_names()) d.push_back(&drr.channel("dU/d" + p));
-    for (auto [kind, window] : {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kSLNC, 11},
-                                {MetricKind::kSLNC, 31}, {MetricKind::kVLNC, 7}, {MetricKind::kVLNC, 11},
+    for (auto [kind, window] : {std::pair{MetricKind::kNC, 0},
+                                {MetricKind::kSLNC, 7},
+                                {MetricKind::kSLNC, 11},
+                                {MetricKind::kSLNC, 31},
+                                {MetricKind::kVLNC, 7},
+                                {MetricKind::kVLNC, 11},
                                 {MetricKind::kVLNC, 31}}) {
       registration::MetricOptions mo;
       mo.kind = kind;
@@ -58,10 +63,15 @@ void run_metrics_bench(const MetricsBenchOptions& o) {
         tg.push_back(bench::time_call([&] { s.evaluate(drr.channel("U"), d, &grad); }));
       }
       const double us_v = 1e6 * bench::median(tv), us_g = 1e6 * bench::median(tg);
-      std::printf("%-24s %-6s %6d %12.1f %22.1f\n", bench::ct_name(file).c_str(), registration::to_string(kind).c_str(),
-                  window, us_v, us_g);
-      csv.cell(bench::ct_name(file)).cell(registration::to_string(kind)).cell(window).cell(o.size).number(us_v)
-          .number(us_g).end_row();
+      std::printf("%-24s %-6s %6d %12.1f %22.1f\n", bench::ct_name(file).c_str(),
+                  registration::to_string(kind).c_str(), window, us_v, us_g);
+      csv.cell(bench::ct_name(file))
+          .cell(registration::to_string(kind))
+          .cell(window)
+          .cell(o.size)
+          .number(us_v)
+          .number(us_g)
+          .end_row();
     }
   }
   csv.write(fs::path(o.out) / "bench_metrics.csv");
@@ -72,12 +82,19 @@ void run_metrics_bench(const MetricsBenchOptions& o) {
 
 void add_bench_metrics_command(CLI::App* bench, Common& common) {
   auto opt = std::make_shared<MetricsBenchOptions>();
-  auto* cmd = bench->add_subcommand("metrics", "Registration similarity metrics: time of value and pose gradient");
-  cmd->add_option("--data", opt->data, "folder with the shared CTs (default $DRRLAB_DATA_DIR, else ../shared/data)");
-  cmd->add_option("--size", opt->size, "detector N (N x N)")->check(CLI::Range(16, 4096))->capture_default_str();
-  cmd->add_option("--repeat", opt->repeat, "timed runs (median)")->check(CLI::Range(1, 10000))->capture_default_str();
+  auto* cmd =
+      bench->add_subcommand("metrics", "Registration similarity metrics: time of value and pose gradient");
+  cmd->add_option("--data", opt->data,
+                  "folder with the shared CTs (default $DRRLAB_DATA_DIR, else ../shared/data)");
+  cmd->add_option("--size", opt->size, "detector N (N x N)")
+      ->check(CLI::Range(16, 4096))
+      ->capture_default_str();
+  cmd->add_option("--repeat", opt->repeat, "timed runs (median)")
+      ->check(CLI::Range(1, 10000))
+      ->capture_default_str();
   cmd->add_option("--out", opt->out, "output folder")->capture_default_str();
-  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")->check(CLI::Range(0, 4096));
+  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")
+      ->check(CLI::Range(0, 4096));
   cmd->callback([opt, &common] {
     const auto guard = apply_common(common);
     run_metrics_bench(*opt);
