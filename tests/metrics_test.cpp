@@ -46,17 +46,79 @@ MetricOptions opt(MetricKind k, int window = 11) {
 }
 
 TEST(Metrics, NcIsInvariantToLinearIntensityChanges) {
+  // Stiff case (../shared/stiff-cases.md, "Similarity metrics"): NC(a I + b, I) = 1 to 1e-12 with
+  // b = 1e4, a = 1e-3, and the value clamped to [-1, 1].
   std::mt19937_64 rng(1);
   const auto x = smooth_image(rng);
-  std::vector<double> y(x.size()), z(x.size());
-  for (size_t p = 0; p < x.size(); ++p) y[p] = 3.5 * x[p] - 2.0, z[p] = -0.5 * x[p] + 7;
-  const Similarity nc(opt(MetricKind::kNC), x, kW, kH);
-  EXPECT_NEAR(nc.evaluate(y), 1.0, 1e-10);  // cancellation in the one-pass sums
-  EXPECT_NEAR(nc.evaluate(z), -1.0, 1e-10);
-  for (MetricKind k : {MetricKind::kSLNC, MetricKind::kVLNC}) {
-    const Similarity s(opt(k, 7), x, kW, kH);
-    EXPECT_NEAR(s.evaluate(y), 1.0, 1e-9) << to_string(k);
+  std::vector<double> y(x.size()), z(x.size()), far(x.size());
+  for (size_t p = 0; p < x.size(); ++p) {
+    y[p] = 3.5 * x[p] - 2.0, z[p] = -0.5 * x[p] + 7;
+    far[p] = 1e-3 * x[p] + 1e4;
   }
+  const Similarity nc(opt(MetricKind::kNC), x, kW, kH);
+  EXPECT_NEAR(nc.evaluate(y), 1.0, 1e-12);
+  EXPECT_NEAR(nc.evaluate(z), -1.0, 1e-12);
+  EXPECT_NEAR(nc.evaluate(far), 1.0, 1e-12);
+  EXPECT_NEAR(Similarity(opt(MetricKind::kNC), far, kW, kH).evaluate(x), 1.0, 1e-12);
+  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC}) {
+    const Similarity s(opt(k, 7), far, kW, kH);
+    for (const std::vector<double>* v :
+         {&x, static_cast<const std::vector<double>*>(&y), static_cast<const std::vector<double>*>(&far)}) {
+      const double m = s.evaluate(*v);
+      EXPECT_NEAR(m, 1.0, 1e-12) << to_string(k);
+      EXPECT_LE(m, 1.0) << to_string(k);
+    }
+    EXPECT_GE(s.evaluate(z), -1.0) << to_string(k);
+  }
+}
+
+// SLNC and VLNC by a direct two-pass computation in every window (stiff case: the box sums of squares
+// against it to 1e-9).
+double direct_windowed(MetricKind kind, int w, const std::vector<double>& x, const std::vector<double>& y,
+                       int width, int height) {
+  const int h = w / 2;
+  double sum = 0, weight = 0;
+  int64_t windows = 0;
+  for (int r = h; r < height - h; ++r)
+    for (int c = h; c < width - h; ++c) {
+      double mx = 0, my = 0;
+      for (int dr = -h; dr <= h; ++dr)
+        for (int dc = -h; dc <= h; ++dc) {
+          const size_t p = static_cast<size_t>(r + dr) * width + (c + dc);
+          mx += x[p], my += y[p];
+        }
+      mx /= w * w, my /= w * w;
+      double vx = 0, vy = 0, cov = 0;
+      for (int dr = -h; dr <= h; ++dr)
+        for (int dc = -h; dc <= h; ++dc) {
+          const size_t p = static_cast<size_t>(r + dr) * width + (c + dc);
+          vx += (x[p] - mx) * (x[p] - mx), vy += (y[p] - my) * (y[p] - my), cov += (x[p] - mx) * (y[p] - my);
+        }
+      const double nc = vx > 0 && vy > 0 ? cov / std::sqrt(vx * vy) : 0.0;
+      ++windows;
+      if (kind == MetricKind::kSLNC) {
+        sum += nc;
+      } else {
+        sum += vy * nc;
+        weight += vy;
+      }
+    }
+  return kind == MetricKind::kSLNC ? sum / static_cast<double>(windows) : sum / weight;
+}
+
+TEST(Metrics, WindowSumsMatchADirectTwoPassComputation) {
+  // A realistic offset and contrast: a measured image at 1e4 +- 1e-1, a DRR of 0 to 10.
+  std::mt19937_64 rng(6);
+  auto x = smooth_image(rng);
+  const auto y = smooth_image(rng);
+  std::normal_distribution<double> noise(0, 0.05);
+  for (double& v : x) v = 1e4 + 0.1 * v + 1e-3 * noise(rng);
+  for (MetricKind kind : {MetricKind::kSLNC, MetricKind::kVLNC})
+    for (int w : {7, 11}) {
+      const double got = Similarity(opt(kind, w), x, kW, kH).evaluate(y);
+      const double want = direct_windowed(kind, w, x, y, kW, kH);
+      EXPECT_NEAR(got, want, 1e-9) << to_string(kind) << " w" << w;
+    }
 }
 
 TEST(Metrics, SlncToleratesASlowlyVaryingBiasThatNcDoesNot) {

@@ -27,10 +27,35 @@ std::vector<double> box(const std::vector<double>& in, int width, int height, in
 // Fills v with n zeros, reusing its memory.
 void zeros(std::vector<double>& v, size_t n) { v.assign(n, 0.0); }
 
-double flat_floor(const std::vector<double>& v, double n) {
-  double peak = 0;
-  for (double a : v) peak = std::max(peak, std::abs(a));
-  return 1e-12 * n * std::max(1.0, peak * peak);
+// The shift every image is centred by, and its flatness floor. The mean (over the mask's pixels, or
+// all) is subtracted so that the one-pass sums sum v^2 - (sum v)^2 / N cancel nothing of an offset
+// (stiff case: NC(a I + b, I) with b = 1e4, a = 1e-3); every metric is invariant to the shift, and so
+// is its derivative image. floor: a variance over N pixels below N max((1e-6 d)^2, (1e-13 m)^2) is
+// flat, d the largest deviation from the mean and m the largest |value| before the shift (a window
+// flat to a millionth of the image's range is flat; the second term absorbs the rounding of the shift).
+struct Shift {
+  double mean = 0, floor = 0;
+};
+
+Shift shift_of(const std::vector<double>& v, const std::vector<uint8_t>& mask, double N) {
+  double sum = 0, count = 0, lo = 0, hi = 0;
+  if (!v.empty()) lo = hi = v[0];
+  for (size_t p = 0; p < v.size(); ++p) {
+    lo = std::min(lo, v[p]), hi = std::max(hi, v[p]);
+    if (mask.empty() || mask[p]) sum += v[p], ++count;
+  }
+  Shift s;
+  s.mean = count > 0 ? sum / count : 0.0;
+  const double dev = std::max(hi - s.mean, s.mean - lo), raw = std::max(std::abs(lo), std::abs(hi));
+  s.floor = N * std::max(1e-12 * dev * dev, 1e-26 * raw * raw);
+  return s;
+}
+
+// Centres v in place (shift_of); returns the floor.
+double centre(std::vector<double>& v, const std::vector<uint8_t>& mask, double N) {
+  const Shift s = shift_of(v, mask, N);
+  for (double& a : v) a -= s.mean;
+  return s.floor;
 }
 
 }  // namespace
@@ -68,12 +93,13 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
                   ", " + std::to_string(p / width) + ")");
   const bool masked = !mask_.empty();
   if (options_.kind == MetricKind::kNC) {
+    for (size_t p = 0; p < n; ++p) terms_ += !masked || mask_[p];
+    if (terms_ == 0) throw Error(what + ": the mask leaves no pixel");
+    floor_x_ = centre(x_, mask_, static_cast<double>(terms_));
     double sxx = 0;
     for (size_t p = 0; p < n; ++p)
-      if (!masked || mask_[p]) Sx_ += x_[p], sxx += x_[p] * x_[p], ++terms_;
-    if (terms_ == 0) throw Error(what + ": the mask leaves no pixel");
+      if (!masked || mask_[p]) Sx_ += x_[p], sxx += x_[p] * x_[p];
     vx_total_ = sxx - Sx_ * Sx_ / static_cast<double>(terms_);
-    floor_x_ = flat_floor(x_, static_cast<double>(terms_));
     return;
   }
   const int w = options_.window;
@@ -101,19 +127,28 @@ Similarity::Similarity(MetricOptions options, std::vector<double> measured, int 
   if (terms_ == 0)
     throw Error(what + ": no window of " + std::to_string(w) + " x " + std::to_string(w) +
                 " pixels lies inside the image and the mask");
+  floor_x_ = centre(x_, {}, N);
   std::vector<double> xx(n);
   for (size_t p = 0; p < n; ++p) xx[p] = x_[p] * x_[p];
   sx_ = box(x_, width, height, w);
   vx_ = box(xx, width, height, w);
   for (size_t p = 0; p < n; ++p) vx_[p] -= sx_[p] * sx_[p] / N;
-  floor_x_ = flat_floor(x_, N);
 }
 
-double Similarity::evaluate(const std::vector<double>& y,
+double Similarity::evaluate(const std::vector<double>& drr,
                             const std::vector<const std::vector<double>*>& derivatives,
                             std::vector<double>* gradient, std::vector<double>* weights) const {
   const size_t n = x_.size();
-  DRRLAB_CHECK(y.size() == n, "DRR size differs from the measured image");
+  DRRLAB_CHECK(drr.size() == n, "DRR size differs from the measured image");
+  const bool nc = options_.kind == MetricKind::kNC;
+  const double N_terms =
+      nc ? static_cast<double>(terms_) : static_cast<double>(options_.window) * options_.window;
+  // The DRR centred by its mean (shift_of), written once: the products below read it.
+  const Shift shift = shift_of(drr, nc ? mask_ : std::vector<uint8_t>{}, N_terms);
+  const double floor_y = shift.floor;
+  ws_.yc.resize(n);
+  for (size_t p = 0; p < n; ++p) ws_.yc[p] = drr[p] - shift.mean;
+  const std::vector<double>& y = ws_.yc;
   const bool want_g = (gradient && !derivatives.empty()) || weights;
   std::vector<double>& g = ws_.g;
   if (want_g) zeros(g, n);
@@ -126,7 +161,7 @@ double Similarity::evaluate(const std::vector<double>& y,
     for (size_t p = 0; p < n; ++p)
       if (!masked || mask_[p]) sy += y[p], syy += y[p] * y[p], sxy += x_[p] * y[p];
     const double vy = syy - sy * sy / N, cov = sxy - Sx_ * sy / N;
-    if (vx_total_ > floor_x_ && vy > flat_floor(y, N)) {
+    if (vx_total_ > floor_x_ && vy > floor_y) {
       const double s = std::sqrt(vx_total_ * vy);
       value = cov / s;
       if (want_g) {
@@ -147,7 +182,6 @@ double Similarity::evaluate(const std::vector<double>& y,
     const std::vector<double>& sy = ws.sy;
     const std::vector<double>& vy = ws.vy;
     const std::vector<double>& cov = ws.cov;
-    const double floor_y = flat_floor(y, N);
     // Per-window coefficients of the derivative image (zero outside Q).
     std::vector<double>& a = ws.a;
     std::vector<double>& am = ws.am;
@@ -225,7 +259,7 @@ double Similarity::evaluate(const std::vector<double>& y,
     }
   }
   if (weights) *weights = g;
-  return value;
+  return std::clamp(value, -1.0, 1.0);  // rounding may leave |value| a few ulps above 1
 }
 
 }  // namespace drrlab::registration

@@ -16,8 +16,10 @@
 // (the seed's convention). A window where the DRR is flat (vy <= floor) also counts NC = 0 with zero
 // gradient in NC and SLNC: the metric then has a kink where a window turns flat, instead of the seed's
 // small-noise device (which makes the value random); in VLNC such a window's term vanishes
-// continuously (sqrt(vy) -> 0), as the seed shows with eq. 2.30. floor = 1e-12 N max(1, peak^2),
-// peak the largest |value| of the image.
+// continuously (sqrt(vy) -> 0), as the seed shows with eq. 2.30. Both images are first shifted by
+// their mean (the metrics and their derivative images are shift-invariant), so that the one-pass
+// window sums cancel no offset; "flat" is a variance below N max((1e-6 d)^2, (1e-13 m)^2), d the
+// image's largest deviation from its mean and m its largest |value|. Values are clamped to [-1, 1].
 //
 // Gradient. Each metric is a function of the DRR's pixels; its derivative image g_p = dM/dy_p is
 // assembled from box filters of per-window coefficients (for SLNC:
@@ -78,7 +80,7 @@ class Similarity {
   double floor_x_ = 0;            // the flat floor of the measured image's variance
   int64_t terms_ = 0;
   struct Workspace {
-    std::vector<double> yy, xy, sy, vy, cov, a, am, b, bm, alpha, beta, A, AM, B, BM, g;
+    std::vector<double> yc, yy, xy, sy, vy, cov, a, am, b, bm, alpha, beta, A, AM, B, BM, g;
   };
   mutable Workspace ws_;
 };
