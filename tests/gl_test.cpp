@@ -4,7 +4,8 @@
 // odd-sized views; L exactly), the per-pixel stack choice and its seam, the 8-bit framebuffer equal
 // bit for bit to the CPU model of gl/accumulator.h on sequences that force repeated carries, at each
 // scheme's limit, one past it, at saturation and with a skipped carry, derivative images by central
-// differences against the analytic ones, and bad input (context, texture limits, settings).
+// differences against the analytic ones, and bad input (context, texture limits, settings). Every
+// 8-bit code is round-tripped through the driver before the accumulator relies on it.
 // Stiff cases (../shared/stiff-cases.md): a source inside the volume, a detector cutting it, a
 // source in the detector plane, sums at the accumulator's capacity.
 #include <gtest/gtest.h>
@@ -52,12 +53,6 @@ const Volume& phantom_volume() {
   static const Volume v = voxelize(EllipsoidPhantom::shepp_logan_3d_modified(90.0, 0.02), {48, 44, 40},
                                    Vec(-100, -100, -100), Vec(100, 100, 100), 2);
   return v;
-}
-
-double rel_rms(const std::vector<double>& a, const std::vector<double>& b) {
-  double num = 0, den = 0;
-  for (size_t i = 0; i < a.size(); ++i) num += (a[i] - b[i]) * (a[i] - b[i]), den += b[i] * b[i];
-  return std::sqrt(num / std::max(den, 1e-300));
 }
 
 // ---------------------------------------------------------------------------------
@@ -128,7 +123,7 @@ TEST(GlFloat32, MatchesTheExactTrilinearIntegralInEveryView) {
   for (const View& view : views()) {
     const Image a = gl.render(view.imager, view.pose, req);
     const Image b = tri.render(view.imager, view.pose, req);
-    const double e = rel_rms(a.channel("U"), b.channel("U"));
+    const double e = test::relative_rms(a.channel("U"), b.channel("U"));
     // The sampler at the same mean step along the rays (the planes are d / cos(phi) apart there).
     const SliceGeometry g = slice_geometry(v, view.imager, view.pose);
     double step_mm = 0;
@@ -137,8 +132,10 @@ TEST(GlFloat32, MatchesTheExactTrilinearIntegralInEveryView) {
       if (g.chord_mm[p] > 0) step_mm += g.mm_per_index[p], ++lit;
     step_mm /= std::max<int64_t>(lit, 1);
     const FixedStepSampler sampled(v, step_mm / v.spacing_mm.minCoeff());
-    const double e_sampled = rel_rms(sampled.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
-    const double e_mid = rel_rms(gl_mid.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
+    const double e_sampled =
+        test::relative_rms(sampled.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
+    const double e_mid =
+        test::relative_rms(gl_mid.render(view.imager, view.pose, {}).channel("U"), b.channel("U"));
     std::printf(
         "%-24s U relative RMS vs trilinear: trapezoid %.3e, midpoint %.3e (sampled at the same mean "
         "step %.2f mm: %.3e)\n",
@@ -166,7 +163,7 @@ TEST(GlFloat32, SlicesPerVoxelConverge) {
     GlSettings settings = osmesa();
     settings.slices_per_voxel = s;
     const GlRenderer gl(v, settings);
-    const double e = rel_rms(gl.render(view.imager, view.pose, {}).channel("U"), ref);
+    const double e = test::relative_rms(gl.render(view.imager, view.pose, {}).channel("U"), ref);
     std::printf("slices_per_voxel %d: U relative RMS %.3e\n", s, e);
     EXPECT_LT(e, previous);
     previous = e;
@@ -193,8 +190,8 @@ TEST(GlFloat32, StiffGeometries) {
     int64_t over = 0;
     for (size_t p = 0; p < U.size(); ++p)
       over += std::abs(U[p] - T[p]) > 2.0 * mu_max * g.mm_per_index[p] + 0.02 * T[p];
-    std::printf("stiff view: U relative RMS %.3e, %lld pixels past the end-piece bound\n", rel_rms(U, T),
-                static_cast<long long>(over));
+    std::printf("stiff view: U relative RMS %.3e, %lld pixels past the end-piece bound\n",
+                test::relative_rms(U, T), static_cast<long long>(over));
     EXPECT_EQ(over, 0);
   }
   // Source in the detector plane: no projection exists; refused naming the imager.
@@ -365,6 +362,35 @@ uint64_t sum_of(const std::vector<uint8_t>& codes) {
   return s;
 }
 
+TEST(GlAccumulator, EveryCodeRoundTripsThroughTheDriver) {
+  // Stiff case (../shared/stiff-cases.md): float-to-8-bit rounding is implementation-defined, so
+  // every code k = 0..255 goes through this driver once, as a texel (R8 or distributed RGBA8), through
+  // the filter (sampled at the texel centre), the shader's split and the blend, and must come back as k.
+  std::vector<float> data(256);
+  for (int k = 0; k < 256; ++k) data[static_cast<size_t>(k)] = static_cast<float>(k) / 255.0f;
+  const Volume v = volume_of({256, 1, 1}, Vec(1, 1, 1), data);
+  // A near-parallel view along z whose pixel centres fall on the voxel centres of the one slice.
+  Imager im;
+  im.name = "codes";
+  im.source_w_mm = Vec(0, 0, -1e7);
+  im.center_w_mm = Vec(0, 0, 1.0);
+  im.cols = 256, im.rows = 1;
+  im.du_mm = im.dv_mm = (1e7 + 1.0) / 1e7;  // the magnification onto the detector
+  for (const auto& name : bit_scheme_names())
+    for (const char* feed : {"after-interpolation", "before-interpolation"}) {
+      GlSettings settings = osmesa(name, feed);
+      settings.mu_max_per_mm = 1.0;
+      const GlRenderer gl(v, settings);
+      const RawRender raw = gl.render_raw(im, test::euler_pose({0, 0, 0, 0, 0, 0}));
+      int wrong = 0;
+      for (int k = 0; k < 256; ++k) {
+        EXPECT_EQ(gl.codes()[static_cast<size_t>(k)], k);
+        wrong += gl.scheme()->recover(raw.rgb[static_cast<size_t>(k)]) != static_cast<uint64_t>(k);
+      }
+      EXPECT_EQ(wrong, 0) << name << " " << feed;
+    }
+}
+
 TEST(GlAccumulator, BitExactAtEachLimitAndOnePastIt) {
   for (const auto& name : bit_scheme_names())
     for (const char* feed : {"after-interpolation", "before-interpolation"}) {
@@ -472,7 +498,7 @@ TEST(GlAccumulator, EightBitUWithinTheQuantisationBoundOfFloat32) {
         }
         const double share = static_cast<double>(inside) / static_cast<double>(U.size());
         std::printf("%s, %s %s: %.4f %% of pixels within the quantisation bound, U rel RMS %.3e\n", view.name,
-                    name.c_str(), feed, 100 * share, rel_rms(U, Uf));
+                    name.c_str(), feed, 100 * share, test::relative_rms(U, Uf));
         EXPECT_GE(share, 0.999) << view.name << " " << name << " " << feed;
       }
     }
@@ -512,7 +538,7 @@ TEST(GlDerivatives, CentralDifferencesApproachTheAnalyticDerivatives) {
   const Image a = gl.render(view.imager, view.pose, req);
   const Image b = tri.render(view.imager, view.pose, req);
   for (const auto& name : view.pose.parameter_names()) {
-    const double e = rel_rms(a.channel("dU/d" + name), b.channel("dU/d" + name));
+    const double e = test::relative_rms(a.channel("dU/d" + name), b.channel("dU/d" + name));
     std::printf("dU/d%s: relative RMS vs analytic trilinear %.3e\n", name.c_str(), e);
     EXPECT_LT(e, 0.03) << name;
   }
@@ -538,7 +564,7 @@ TEST(GlContext, EglAndOsmesaRenderTheSameImage) {
   const View view = views()[1];
   const auto Ue = e->render(view.imager, view.pose, {}).channel("U");
   const auto Uo = o.render(view.imager, view.pose, {}).channel("U");
-  EXPECT_LT(rel_rms(Ue, Uo), 1e-6);
+  EXPECT_LT(test::relative_rms(Ue, Uo), 1e-6);
 }
 
 TEST(GlBadInput, VolumeBeyondTheTextureLimitsIsRefusedNamingTheLimit) {
@@ -646,8 +672,8 @@ TEST(GlRealCt, PelvisFloat32WithinOnePerMilleOfTrilinear) {
   const TrilinearIntegrator tri(*data.mu);
   for (const Pose& pose :
        {scene.poses[0], test::euler_pose({3, -4, 2, 4, -6, 8}, scene.poses[0].center_w_mm)}) {
-    const double e = rel_rms(gl.render(scene.imagers[0], pose, {}).channel("U"),
-                             tri.render(scene.imagers[0], pose, {}).channel("U"));
+    const double e = test::relative_rms(gl.render(scene.imagers[0], pose, {}).channel("U"),
+                                        tri.render(scene.imagers[0], pose, {}).channel("U"));
     std::printf("pelvis: U relative RMS vs trilinear %.3e\n", e);
     EXPECT_LT(e, 1e-3);
   }

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cfenv>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <fstream>
@@ -208,6 +209,15 @@ Imager ap_imager(int cols, int rows, double spacing_mm, double source_distance_m
 Imager ap_imager_of_width(const Eigen::Vector3d& iso, int n, double width_mm, double source_distance_mm,
                           double detector_distance_mm) {
   return ap_imager(n, n, width_mm / n, source_distance_mm, detector_distance_mm, iso);
+}
+
+double relative_rms(const std::vector<double>& a, const std::vector<double>& ref) {
+  double se = 0, sr = 0;
+  for (size_t n = 0; n < a.size(); ++n) {
+    se += (a[n] - ref[n]) * (a[n] - ref[n]);
+    sr += ref[n] * ref[n];
+  }
+  return std::sqrt(se / sr);
 }
 
 std::string read_text(const std::filesystem::path& path) {

@@ -62,6 +62,9 @@ std::string read_text(const std::filesystem::path& path);
 // Names of the entries of `folder`, sorted.
 std::vector<std::string> folder_entries(const std::filesystem::path& folder);
 
+// |a - ref|_2 / |ref|_2: the relative RMS error of an image against a reference.
+double relative_rms(const std::vector<double>& a, const std::vector<double>& ref);
+
 // Runs `fn`, expecting a drrlab::Error whose message is one line and contains every `needle`.
 void expect_error(const std::function<void()>& fn, const std::vector<std::string>& needles);
 

@@ -762,15 +762,6 @@ TEST(TrilinearIntegrator, RegisteredWithChannelsInOrder) {
 // (g) The fixed-step sampler converges to the exact integral
 // ---------------------------------------------------------------------------------
 
-double rel_rms(const std::vector<double>& a, const std::vector<double>& ref) {
-  double se = 0, sr = 0;
-  for (size_t n = 0; n < a.size(); ++n) {
-    se += (a[n] - ref[n]) * (a[n] - ref[n]);
-    sr += ref[n] * ref[n];
-  }
-  return std::sqrt(se / sr);
-}
-
 void check_sampler_convergence(const Volume& v, const Imager& im, const Pose& pose, const char* label) {
   const TrilinearIntegrator tri(v);
   RenderRequest req;
@@ -782,10 +773,10 @@ void check_sampler_convergence(const Volume& v, const Imager& im, const Pose& po
   for (double step : steps) {
     const FixedStepSampler sampler(v, step);
     const Image img = sampler.render(im, pose, req);
-    eu.push_back(rel_rms(img.channel("U"), ref.channel("U")));
+    eu.push_back(test::relative_rms(img.channel("U"), ref.channel("U")));
     double worst = 0;
     for (const auto& n : names)
-      worst = std::max(worst, rel_rms(img.channel("dU/d" + n), ref.channel("dU/d" + n)));
+      worst = std::max(worst, test::relative_rms(img.channel("dU/d" + n), ref.channel("dU/d" + n)));
     ed.push_back(worst);
   }
   for (size_t n = 0; n < steps.size(); ++n) {

@@ -82,6 +82,19 @@ Scene method_scene(const std::string& method, double step_voxels) {
   return s;
 }
 
+RelativeErrors relative_errors(const std::vector<double>& a, const std::vector<double>& ref) {
+  double se = 0, sr = 0, me = 0, mr = 0;
+  for (size_t n = 0; n < a.size(); ++n) {
+    const double e = a[n] - ref[n];
+    se += e * e;
+    sr += ref[n] * ref[n];
+    me = std::max(me, std::abs(e));
+    mr = std::max(mr, std::abs(ref[n]));
+  }
+  if (sr == 0) return {se == 0 ? 0.0 : INFINITY, me == 0 ? 0.0 : INFINITY};
+  return {std::sqrt(se / sr), me / mr};
+}
+
 double median(std::vector<double> v) {
   if (v.empty()) return std::numeric_limits<double>::quiet_NaN();
   std::sort(v.begin(), v.end());

@@ -94,6 +94,17 @@ double minimum(const std::vector<double>& v);
 double summarise_times(const std::vector<double>& v, bool use_median);
 
 // ---------------------------------------------------------------------------------
+// Errors
+// ---------------------------------------------------------------------------------
+
+// An image's error against a reference: RMS of (a - ref) over RMS of ref, and max |a - ref| over
+// max |ref| (each 0 when both are 0, +inf when only the reference is).
+struct RelativeErrors {
+  double rms = 0, max = 0;
+};
+RelativeErrors relative_errors(const std::vector<double>& a, const std::vector<double>& ref);
+
+// ---------------------------------------------------------------------------------
 // Formatting and CSV
 // ---------------------------------------------------------------------------------
 

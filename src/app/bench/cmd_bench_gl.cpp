@@ -85,20 +85,6 @@ std::vector<GlSettings> modes(const GlBenchOptions& o) {
   return out;
 }
 
-struct Errors {
-  double rms = NAN, max = NAN;
-};
-Errors errors(const std::vector<double>& a, const std::vector<double>& ref) {
-  double num = 0, den = 0, mx = 0, ref_max = 0;
-  for (size_t i = 0; i < a.size(); ++i) {
-    const double d = a[i] - ref[i];
-    num += d * d, den += ref[i] * ref[i];
-    mx = std::max(mx, std::abs(d));
-    ref_max = std::max(ref_max, std::abs(ref[i]));
-  }
-  return {std::sqrt(num / std::max(den, 1e-300)), mx / std::max(ref_max, 1e-300)};
-}
-
 template <class F>
 double time_per_call(int repeat, F&& f) {
   f();  // warm (shader JIT, page faults)
@@ -151,7 +137,7 @@ struct Row {
   std::string ct, mode, accumulator, feed, filter, rule;
   int spv = 1, size = 0;
   double ms = NAN;
-  Errors vs_exact, vs_tri;
+  bench::RelativeErrors vs_exact, vs_tri;
   double within_bound = NAN;  // share of pixels within the quantisation bound of the float twin
   int64_t saturated = 0, clamped = 0, carries = 0;
 };
@@ -246,9 +232,9 @@ void run_gl_bench(const GlBenchOptions& o) {
       double t_tg = NAN, e_tg = NAN;
       if (tg) {
         t_tg = time_per_call(o.repeat, [&] { tg->render_into(im, c.pose, {}, img); });
-        e_tg = errors(img.channel("U"), ref_tri[n]).rms;
+        e_tg = bench::relative_errors(img.channel("U"), ref_tri[n]).rms;
       }
-      const double e_exact = errors(ref_exact[n], ref_tri[n]).rms;
+      const double e_exact = bench::relative_errors(ref_exact[n], ref_tri[n]).rms;
       for (auto [name, t, e] : {std::tuple<const char*, double, double>{"exact", t_exact, e_exact},
                                 {"trilinear", t_tri, 0.0},
                                 {"transgraph-float32", t_tg, e_tg}}) {
@@ -273,8 +259,8 @@ void run_gl_bench(const GlBenchOptions& o) {
         RenderStats stats;
         r.ms = 1e3 * time_per_call(o.repeat, [&] { g.render_into(im, c.pose, {}, img, &stats); });
         const std::vector<double> U = img.channel("U");
-        r.vs_exact = errors(U, ref_exact[n]);
-        r.vs_tri = errors(U, ref_tri[n]);
+        r.vs_exact = bench::relative_errors(U, ref_exact[n]);
+        r.vs_tri = bench::relative_errors(U, ref_tri[n]);
         r.clamped = g.clamped_voxels();
         const std::string key =
             s.filter + s.rule + std::to_string(s.slices_per_voxel) + "/" + std::to_string(n);
@@ -413,7 +399,9 @@ void run_gl_derivative_bench(const DerivOptions& o) {
       double worst = 0;
       std::vector<double> per;
       for (const auto& p : c.pose.parameter_names()) {
-        per.push_back(errors(refs[0].second.channel("dU/d" + p), refs[1].second.channel("dU/d" + p)).rms);
+        per.push_back(
+            bench::relative_errors(refs[0].second.channel("dU/d" + p), refs[1].second.channel("dU/d" + p))
+                .rms);
         worst = std::max(worst, per.back());
       }
       csv.number(worst);
@@ -443,7 +431,8 @@ void run_gl_derivative_bench(const DerivOptions& o) {
             double worst = 0;
             std::vector<double> per;
             for (const auto& p : c.pose.parameter_names()) {
-              const Errors e = errors(img.channel("dU/d" + p), refs[k].second.channel("dU/d" + p));
+              const bench::RelativeErrors e =
+                  bench::relative_errors(img.channel("dU/d" + p), refs[k].second.channel("dU/d" + p));
               per.push_back(e.rms);
               worst = std::max(worst, e.rms);
             }

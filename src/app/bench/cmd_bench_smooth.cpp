@@ -51,20 +51,6 @@ Timed render_timed(const Renderer& r, const Imager& im, const Pose& pose, bool d
   return out;
 }
 
-// RMS of (a - b) over RMS of b, and max |a - b| over max |b|.
-std::pair<double, double> rel_errors(const std::vector<double>& a, const std::vector<double>& b) {
-  double se = 0, sb = 0, me = 0, mb = 0;
-  for (size_t n = 0; n < a.size(); ++n) {
-    const double e = a[n] - b[n];
-    se += e * e;
-    sb += b[n] * b[n];
-    me = std::max(me, std::abs(e));
-    mb = std::max(mb, std::abs(b[n]));
-  }
-  if (sb == 0) return {se == 0 ? 0.0 : INFINITY, me == 0 ? 0.0 : INFINITY};
-  return {std::sqrt(se / sb), me / mb};
-}
-
 struct Row {
   std::string ct, renderer, channel;
   double step = 0, seconds = 0, rel_rms = 0, rel_max = 0;
@@ -84,12 +70,12 @@ void measure_against(SmoothReport& rep, const std::string& ct, const std::string
                      Series& s_u, Series& s_d) {
   const Timed u = render_timed(r, im, pose, false, repeat);
   const Timed d = render_timed(r, im, pose, true, repeat);
-  const auto [urms, umax] = rel_errors(u.image.channel("U"), truth.channel("U"));
+  const auto [urms, umax] = bench::relative_errors(u.image.channel("U"), truth.channel("U"));
   rep.rows.push_back({ct, label, "U", step, u.seconds, urms, umax});
   double worst = 0;
   for (const auto& ch : truth.names) {
     if (ch == "U") continue;
-    const auto [drms, dmax] = rel_errors(d.image.channel(ch), truth.channel(ch));
+    const auto [drms, dmax] = bench::relative_errors(d.image.channel(ch), truth.channel(ch));
     rep.rows.push_back({ct, label, ch, step, d.seconds, drms, dmax});
     worst = std::max(worst, drms);
   }
@@ -118,7 +104,7 @@ void fd_figure(SmoothReport& rep, const std::string& ct, const std::string& tag,
       const auto& um = im_.channel("U");
       std::vector<double> fd(up.size());
       for (size_t n = 0; n < fd.size(); ++n) fd[n] = (up[n] - um[n]) / (2 * h);
-      const double e = rel_errors(fd, dtx).first;
+      const double e = bench::relative_errors(fd, dtx).rms;
       (which ? fd_tri : fd_exact).x.push_back(h);
       (which ? fd_tri : fd_exact).y.push_back(e);
       rep.rows.push_back({ct, which ? "FD of trilinear U" : "FD of exact U", "dU/dtx", h, 0, e, NAN});
