@@ -7,6 +7,10 @@ find_package(nlohmann_json 3.10 REQUIRED CONFIG)
 find_package(CLI11 2.1 REQUIRED CONFIG)
 find_package(ZLIB REQUIRED)
 find_package(PNG REQUIRED)
+# The registration optimizers (src/registration/optimizer.cpp): Ceres for BFGS, L-BFGS (Wolfe line
+# searches) and Levenberg-Marquardt, NLopt for Nelder-Mead.
+find_package(Ceres 2.1 REQUIRED CONFIG)
+find_package(NLopt 2.7 REQUIRED CONFIG)
 if(DRRLAB_BUILD_TESTS)
   find_package(GTest 1.12 REQUIRED CONFIG)
 endif()

@@ -23,6 +23,9 @@ add_library(drrlab_core
   pipeline/pipeline.cpp
   pipeline/golden.cpp
   registration/metrics.cpp
+  registration/optimizer.cpp
+  registration/imaging_chain.cpp
+  registration/objective.cpp
 )
 add_library(drrlab::core ALIAS drrlab_core)
 # Includes name their module: "core/volume.h", "pipeline/pipeline.h" (root src/), and
@@ -33,6 +36,7 @@ target_include_directories(drrlab_core PUBLIC
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/generated>)
 target_link_libraries(drrlab_core
   PUBLIC Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json drrlab::fp
-  PRIVATE OpenEXR::OpenEXR PNG::PNG ZLIB::ZLIB drrlab::warnings opencv_core opencv_imgproc)
+  PRIVATE OpenEXR::OpenEXR PNG::PNG ZLIB::ZLIB drrlab::warnings opencv_core opencv_imgproc Ceres::ceres
+          NLopt::nlopt)
 # The registration metrics' box filters (src/registration/) use OpenCV's imgproc.
 target_include_directories(drrlab_core PRIVATE ${OpenCV_INCLUDE_DIRS})

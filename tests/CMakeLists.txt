@@ -82,3 +82,7 @@ if(DRRLAB_WITH_GL)  # gl/ is not built without it (its CPU accumulator model inc
   drrlab_add_test(gl quick DATA GlRealCt.*)
 endif()
 drrlab_add_test(metrics quick)
+drrlab_add_test(optimizer quick)
+drrlab_add_test(imaging_chain quick)
+drrlab_add_test(objective quick)
+drrlab_add_test(register quick)

@@ -6,6 +6,10 @@ add_executable(drrlab
   cmd_compare.cpp
   cmd_golden.cpp
   cmd_transgraph.cpp
+  cmd_register.cpp
+  cmd_simulate.cpp
+  cmd_similarity.cpp
+  cmd_study.cpp
   bench/bench_transgraph_report.cpp
   bench/bench_util.cpp
   bench/cmd_bench.cpp

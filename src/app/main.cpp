@@ -46,6 +46,10 @@ int main(int argc, char** argv) {
   drrlab::cli::add_bench_command(app, common);
   drrlab::cli::add_golden_command(app, common);
   drrlab::cli::add_transgraph_command(app, common);
+  drrlab::cli::add_register_command(app, common);
+  drrlab::cli::add_simulate_command(app, common);
+  drrlab::cli::add_similarity_command(app, common);
+  drrlab::cli::add_study_command(app, common);
   // Global options are also accepted after the subcommand (drrlab drr s.json --threads 2).
   for (auto* sub : app.get_subcommands({})) {
     sub->add_option("--threads", common.threads, "worker threads (default: all cores)")

@@ -300,6 +300,12 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
   // accepted here only as an object so that one scene can serve both commands.
   if (const json* t = f.optional("transgraph"))
     if (!t->is_object()) f.error_at("transgraph", "must be an object");
+  // Likewise the registration section (../shared/register-v1.md; `drrlab register`, parsed by
+  // src/registration/objective.h) and the simulation section (`drrlab simulate`,
+  // src/registration/imaging_chain.h).
+  for (const char* section : {"registration", "simulation"})
+    if (const json* t = f.optional(section))
+      if (!t->is_object()) f.error_at(section, "must be an object");
   f.finish();
   using Input = MethodCapabilities::Input;
   const Input input = RendererRegistry::global().find(scene.render.method)->capabilities.input;

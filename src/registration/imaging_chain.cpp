@@ -1,0 +1,2 @@
+// placeholder
+#include "registration/imaging_chain.h"

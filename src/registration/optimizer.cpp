@@ -1,0 +1,3 @@
+// placeholder
+#include "registration/optimizer.h"
+namespace drrlab::registration {}
