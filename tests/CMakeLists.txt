@@ -33,7 +33,7 @@ function(drrlab_add_test module)
   if(module STREQUAL "plot")
     target_sources(${module}_test PRIVATE ${PROJECT_SOURCE_DIR}/src/app/bench/plot.cpp)  # the benches' plots
   endif()
-  if(module STREQUAL "cli")
+  if(module STREQUAL "cli" OR module STREQUAL "register" OR module STREQUAL "imaging_chain")
     add_dependencies(${module}_test drrlab)  # runs the executable
   endif()
   set(others "")

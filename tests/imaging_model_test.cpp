@@ -165,6 +165,35 @@ TEST(RotationEuler, GimbalLockOnlyDependsOnRxMinusRzAtPlus90) {
 // Quaternion rotations
 // ---------------------------------------------------------------------------------
 
+TEST(Reparameterize, RoundTripsEveryParameterizationAndCentre) {
+  // The same T_ct_w in euler and quaternion form about another centre, and back, for random poses.
+  std::mt19937_64 rng(11);
+  std::uniform_real_distribution<double> u(-1, 1);
+  for (int n = 0; n < 200; ++n) {
+    const Pose p =
+        test::euler_pose({40 * u(rng), 40 * u(rng), 40 * u(rng), 170 * u(rng), 85 * u(rng), 170 * u(rng)},
+                         Vec3(30 * u(rng), 30 * u(rng), 30 * u(rng)));
+    const Vec3 c(100 * u(rng), 100 * u(rng), 100 * u(rng));
+    const Pose q = reparameterize(p, PoseParameterization::Quaternion, c);
+    EXPECT_GE(q.values[3], 0.0);
+    EXPECT_EQ(q.center_w_mm, c);
+    const Pose e = reparameterize(q, PoseParameterization::Euler, p.center_w_mm);
+    EXPECT_LT((q.T_ct_w().matrix() - p.T_ct_w().matrix()).norm(), 1e-11);
+    for (int k = 0; k < 6; ++k) EXPECT_NEAR(e.values[k], p.values[k], 1e-9) << k;
+  }
+}
+
+TEST(Reparameterize, GimbalLockGivesTheSameRotation) {
+  // Stiff: ry = +-90 deg, where only rx -+ rz is defined: the rotation is kept, rz = 0.
+  for (double ry : {90.0, -90.0}) {
+    const Pose p = test::euler_pose({1, 2, 3, 30, ry, 50});
+    const Pose e = reparameterize(p, PoseParameterization::Euler, Vec3::Zero());
+    EXPECT_EQ(e.values[5], 0.0);
+    EXPECT_NEAR(e.values[4], ry, 1e-6);
+    EXPECT_LT((e.rotation() - p.rotation()).norm(), 1e-9);
+  }
+}
+
 TEST(RotationQuaternion, MatchesEigenNormalizedQuaternion) {
   std::mt19937_64 rng(3);
   std::normal_distribution<double> n(0.0, 2.0);

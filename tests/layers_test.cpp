@@ -4,7 +4,8 @@
 //   core        src/core/             imaging model, volumes, images, scenes, renderer interface
 //                                     and registry, phantoms, shared utilities
 //   pipeline    src/pipeline/         scene -> renders via the registry; golden files
-//   registration src/registration/    similarity metrics and their pose gradients
+//   registration src/registration/    the registration loop: metrics, optimizers, objective, simulation;
+//                                     above the pipeline (it makes renderers for scenes through it)
 //   reference   reference/            golden producers (exact, trilinear, sampled, analytic)
 //   oracle      reference/oracle/     the float64 Siddon test oracle
 //   transgraph  reference/transgraph/ the Transgraph, built by the golden producers
@@ -52,7 +53,7 @@ const std::map<std::string, std::set<std::string>>& allowed() {
   static const std::map<std::string, std::set<std::string>> kAllowed = {
       {"core", {"core", "generated"}},
       {"pipeline", {"core", "pipeline", "generated"}},
-      {"registration", {"core", "registration", "generated"}},
+      {"registration", {"core", "pipeline", "registration", "generated"}},
       {"reference", {"core", "reference", "generated"}},
       {"oracle", {"core", "oracle", "generated"}},
       {"transgraph", {"core", "reference", "transgraph", "generated"}},

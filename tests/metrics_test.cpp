@@ -159,7 +159,7 @@ TEST(Metrics, FlatWindowsAreDefined) {
       if (c < kW / 2) x[static_cast<size_t>(r) * kW + c] = 2.0;
       if (r >= kH / 2) y[static_cast<size_t>(r) * kW + c] = 0.0;
     }
-  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC}) {
+  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC, MetricKind::kGC}) {
     const Similarity s(opt(k, 7), x, kW, kH);
     std::vector<double> w;
     const double v = s.evaluate(y, {}, nullptr, &w);
@@ -169,8 +169,29 @@ TEST(Metrics, FlatWindowsAreDefined) {
   }
   // Both flat everywhere: 0.
   const std::vector<double> flat(x.size(), 1.0);
-  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC})
+  for (MetricKind k : {MetricKind::kNC, MetricKind::kSLNC, MetricKind::kVLNC, MetricKind::kGC})
     EXPECT_EQ(Similarity(opt(k, 7), flat, kW, kH).evaluate(flat), 0.0) << to_string(k);
+}
+
+TEST(Metrics, GcIsTheMeanNcOfTheSobelGradientImages) {
+  // GC ignores an additive ramp that NC does not (its gradient is a constant in the Sobel images that
+  // NC of those removes), and equals 1 for a linear intensity change of the image.
+  std::mt19937_64 rng(8);
+  const auto x = smooth_image(rng);
+  std::vector<double> y = x;
+  for (size_t p = 0; p < y.size(); ++p) y[p] = 3.0 * x[p] - 7.0;
+  EXPECT_NEAR(Similarity(opt(MetricKind::kGC), x, kW, kH).evaluate(y), 1.0, 1e-12);
+  std::vector<double> ramp = x;
+  for (int r = 0; r < kH; ++r)
+    for (int c = 0; c < kW; ++c) ramp[static_cast<size_t>(r) * kW + c] += 0.05 * c + 0.02 * r;
+  EXPECT_NEAR(Similarity(opt(MetricKind::kGC), x, kW, kH).evaluate(ramp), 1.0, 1e-12);
+  EXPECT_LT(Similarity(opt(MetricKind::kNC), x, kW, kH).evaluate(ramp), 0.99);
+  // An unrelated image: well below 1, and symmetric in its arguments.
+  const auto z = smooth_image(rng);
+  const double a = Similarity(opt(MetricKind::kGC), x, kW, kH).evaluate(z);
+  const double b = Similarity(opt(MetricKind::kGC), z, kW, kH).evaluate(x);
+  EXPECT_LT(a, 0.9);
+  EXPECT_NEAR(a, b, 1e-12);
 }
 
 // y(gamma) = y0 + sum_k gamma_k D_k + 1/2 sum_k gamma_k^2 E_k: dy/dgamma_k = D_k + gamma_k E_k.
@@ -206,7 +227,8 @@ TEST(Metrics, AnalyticGradientsMatchRichardsonDifferences) {
                                 {MetricKind::kSLNC, 7},
                                 {MetricKind::kSLNC, 11},
                                 {MetricKind::kVLNC, 7},
-                                {MetricKind::kVLNC, 11}}) {
+                                {MetricKind::kVLNC, 11},
+                                {MetricKind::kGC, 0}}) {
       const Similarity s(opt(kind, window), x, kW, kH, masked ? mask : std::vector<uint8_t>{});
       const auto d = drr.derivatives(g0);
       std::vector<const std::vector<double>*> dp;
@@ -247,8 +269,10 @@ TEST(Metrics, GradientThroughTrilinearDerivativeChannelsWithinOnePpm) {
   RenderRequest req;
   req.derivatives = true;
   const Image drr = tri.render(im, at, req);
-  for (auto [kind, window] :
-       {std::pair{MetricKind::kNC, 0}, {MetricKind::kSLNC, 7}, {MetricKind::kVLNC, 7}}) {
+  for (auto [kind, window] : {std::pair{MetricKind::kNC, 0},
+                              {MetricKind::kSLNC, 7},
+                              {MetricKind::kVLNC, 7},
+                              {MetricKind::kGC, 0}}) {
     const Similarity s(opt(kind, window), measured, im.cols, im.rows);
     std::vector<const std::vector<double>*> d;
     for (const auto& p : at.parameter_names()) d.push_back(&drr.channel("dU/d" + p));
@@ -266,6 +290,46 @@ TEST(Metrics, GradientThroughTrilinearDerivativeChannelsWithinOnePpm) {
     std::printf("%s", report.to_string().c_str());
     for (size_t k = 0; k < 6; ++k) EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
   }
+}
+
+TEST(Metrics, LeastSquaresResidualsMatchTheValueAndTheirJacobianRichardson) {
+  // 1/2 |r|^2 = scale^2 (1 - value) for NC and GC, and J against Richardson differences of r.
+  std::mt19937_64 rng(9);
+  SyntheticDrr drr;
+  drr.y0 = smooth_image(rng);
+  for (int k = 0; k < 6; ++k) drr.D.push_back(smooth_image(rng)), drr.E.push_back(smooth_image(rng));
+  const auto x = smooth_image(rng);
+  std::vector<uint8_t> mask(x.size(), 1);
+  for (int r = 5; r < 14; ++r)
+    for (int c = 8; c < 20; ++c) mask[static_cast<size_t>(r) * kW + c] = 0;
+  const std::vector<double> g0 = {0.1, -0.2, 0.05, 0.3, -0.1, 0.2};
+  const double scale = 0.7;
+  for (bool masked : {false, true})
+    for (MetricKind kind : {MetricKind::kNC, MetricKind::kGC}) {
+      const Similarity s(opt(kind), x, kW, kH, masked ? mask : std::vector<uint8_t>{});
+      const int64_t m = s.residual_count();
+      ASSERT_GT(m, 0);
+      const auto d = drr.derivatives(g0);
+      std::vector<const std::vector<double>*> dp;
+      for (const auto& v : d) dp.push_back(&v);
+      std::vector<double> r(static_cast<size_t>(m)), J(static_cast<size_t>(m) * 6);
+      s.residuals(drr.at(g0), dp, scale, r.data(), J.data());
+      double half = 0;
+      for (double v : r) half += 0.5 * v * v;
+      EXPECT_NEAR(half, scale * scale * (1.0 - s.evaluate(drr.at(g0))), 1e-12) << to_string(kind);
+      std::vector<std::vector<double>> analytic(6, std::vector<double>(static_cast<size_t>(m)));
+      for (int64_t i = 0; i < m; ++i)
+        for (int k = 0; k < 6; ++k) analytic[k][static_cast<size_t>(i)] = J[static_cast<size_t>(i * 6 + k)];
+      auto f = [&](const std::vector<double>& g) {
+        std::vector<double> out(static_cast<size_t>(m));
+        s.residuals(drr.at(g), {}, scale, out.data(), nullptr);
+        return out;
+      };
+      GradientCheckOptions o;
+      o.label = to_string(kind) + " residuals" + (masked ? " masked" : "");
+      const auto report = check_gradient(f, g0, std::vector<double>(6, 1e-2), analytic, o);
+      for (size_t k = 0; k < 6; ++k) EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
+    }
 }
 
 TEST(Metrics, BadInputIsOneLineNamingTheProblem) {

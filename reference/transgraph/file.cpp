@@ -342,7 +342,17 @@ Transgraph read_transgraph(const std::filesystem::path& path) {
     tg.settings.integrator = st.at("integrator").get<std::string>();
     tg.settings.value_type = st.at("value_type").get<std::string>();
     tg.settings.pose_range = st.at("pose_range").get<std::vector<std::array<double, 2>>>();
-    tg.settings.nominal_pose.values = st.at("nominal_pose").at("values").get<std::vector<double>>();
+    const json& nominal = st.at("nominal_pose");
+    tg.settings.nominal_pose.values = nominal.at("values").get<std::vector<double>>();
+    // The parameterization and rotation centre of the range (Renderer::covers_pose).
+    tg.settings.nominal_pose.parameterization =
+        nominal.value("parameterization", std::string("euler")) == "quaternion"
+            ? PoseParameterization::Quaternion
+            : PoseParameterization::Euler;
+    if (nominal.contains("center")) {
+      const auto c = nominal.at("center").get<std::vector<double>>();
+      if (c.size() == 3) tg.settings.nominal_pose.center_w_mm = Vec3(c[0], c[1], c[2]);
+    }
     tg.settings.layout = st.value("layout", std::string("naive"));
     tg.settings.path_length = st.value("path_length", false);
     for (const json& t : h.at("tables")) {

@@ -4,6 +4,7 @@
 #include <cmath>
 #include <limits>
 #include <memory>
+#include <sstream>
 #include <string>
 #include <type_traits>
 #include <vector>
@@ -225,6 +226,28 @@ const TransgraphTable& Transgraph::table_for(const std::string& imager) const {
 void TransgraphRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
                                      Image& out, RenderStats* stats) const {
   render_table_into(tg_.table_for(imager.name), imager, pose, request, out, stats);
+}
+
+bool TransgraphRenderer::covers_pose(const Pose& pose, std::string* why) const {
+  const Pose& nominal = tg_.settings.nominal_pose;
+  const auto& range = tg_.settings.pose_range;
+  if (range.size() != nominal.values.size()) return true;  // no range recorded: nothing to check
+  const Pose p = reparameterize(pose, nominal.parameterization, nominal.center_w_mm);
+  const auto names = nominal.parameter_names();
+  for (size_t n = 0; n < range.size(); ++n) {
+    double d = p.values[n] - nominal.values[n];
+    if (nominal.parameterization == PoseParameterization::Euler && n >= 3) d = std::remainder(d, 360.0);
+    if (d < range[n][0] - 1e-9 || d > range[n][1] + 1e-9) {
+      if (why) {
+        std::ostringstream o;
+        o << "the pose is outside the Transgraph's pose range: " << names[n] << " is " << d
+          << " from the nominal pose, the range is [" << range[n][0] << ", " << range[n][1] << "]";
+        *why = o.str();
+      }
+      return false;
+    }
+  }
+  return true;
 }
 
 Image TransgraphRenderer::render_table(const TransgraphTable& tb, const Imager& imager, const Pose& pose,

@@ -357,6 +357,10 @@ class TransgraphRenderer : public Renderer {
   const FastCounts& fast_counts() const { return fast_counts_; }
   void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                    RenderStats* stats = nullptr) const override;
+  // The pose range of the build (transgraph.nominal_pose + transgraph.pose_range), the pose expressed in
+  // the nominal pose's parameterization and rotation centre (reparameterize), angles compared modulo 360
+  // deg, with 1e-9 of slack.
+  bool covers_pose(const Pose& pose, std::string* why = nullptr) const override;
   // Renders with an explicit table (tests, benchmarks).
   Image render_table(const TransgraphTable& table, const Imager& imager, const Pose& pose,
                      const RenderRequest& request, RenderStats* stats = nullptr) const;

@@ -21,10 +21,10 @@ void add_compare_command(CLI::App& app, Common& common);
 void add_bench_command(CLI::App& app, Common& common);
 void add_golden_command(CLI::App& app, Common& common);
 void add_transgraph_command(CLI::App& app, Common& common);
-void add_register_command(CLI::App& app, Common& common);    // drrlab register
-void add_simulate_command(CLI::App& app, Common& common);    // drrlab simulate
-void add_similarity_command(CLI::App& app, Common& common);  // drrlab similarity
-void add_study_command(CLI::App& app, Common& common);       // drrlab study
+void add_register_command(CLI::App& app, Common& common);        // drrlab register
+void add_simulate_command(CLI::App& app, Common& common);        // drrlab simulate
+void add_similarity_command(CLI::App& app, Common& common);      // drrlab similarity
+void add_study_command(CLI::App& app, Common& common);           // drrlab study
 void add_bench_smooth_command(CLI::App* bench, Common& common);  // drrlab bench smooth
 void add_bench_gl_command(CLI::App* bench, Common& common);
 void add_bench_metrics_command(

@@ -1,6 +1,7 @@
 #include "core/imaging_model.h"
 
 #include <Eigen/SVD>
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <sstream>
@@ -99,6 +100,37 @@ Eigen::Isometry3d Pose::T_ct_w() const {
   T.linear() = R;
   T.translation() = center_w_mm - R * center_w_mm + translation_mm();
   return T;
+}
+
+Pose reparameterize(const Pose& pose, PoseParameterization to, const Vec3& center_w_mm) {
+  const Eigen::Isometry3d T = pose.T_ct_w();
+  const Mat3 R = T.linear();
+  const Vec3 t = T * center_w_mm - center_w_mm;
+  Pose out;
+  out.parameterization = to;
+  out.center_w_mm = center_w_mm;
+  if (to == PoseParameterization::Euler) {
+    // R = Rz Ry Rx: R(2,0) = -sin ry, R(2,1) = cos ry sin rx, R(2,2) = cos ry cos rx,
+    // R(1,0) = cos ry sin rz, R(0,0) = cos ry cos rz.
+    const double s_ry = std::clamp(-R(2, 0), -1.0, 1.0);
+    double rx, ry, rz;
+    if (std::abs(s_ry) < 1.0 - 1e-12) {
+      ry = std::asin(s_ry);
+      rx = std::atan2(R(2, 1), R(2, 2));
+      rz = std::atan2(R(1, 0), R(0, 0));
+    } else {  // gimbal lock: only rx -+ rz is defined
+      ry = s_ry > 0 ? kPi / 2 : -kPi / 2;
+      rz = 0;
+      rx = std::atan2(s_ry > 0 ? R(0, 1) : -R(0, 1), R(1, 1));
+    }
+    out.values = {t.x(), t.y(), t.z(), rx / kDegToRad, ry / kDegToRad, rz / kDegToRad};
+  } else {
+    Eigen::Quaterniond q(R);
+    q.normalize();
+    if (q.w() < 0) q.coeffs() = -q.coeffs();
+    out.values = {t.x(), t.y(), t.z(), q.w(), q.x(), q.y(), q.z()};
+  }
+  return out;
 }
 
 std::vector<std::string> Pose::parameter_names() const {

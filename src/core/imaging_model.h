@@ -98,6 +98,11 @@ struct Pose {
 
 std::string to_string(PoseParameterization p);
 
+// The same transform T_ct_w in another parameterization and rotation centre: t = T_ct_w(c') - c'.
+// Euler angles of R = Rz Ry Rx with ry in [-90, 90] deg and rx, rz in (-180, 180] (at ry = +-90 deg,
+// gimbal lock, rx takes the whole rotation about the locked axis and rz = 0); the quaternion has s >= 0.
+Pose reparameterize(const Pose& pose, PoseParameterization to, const Vec3& center_w_mm);
+
 // Pose derivatives (seed eq. 2.8-2.12 for euler; eq. 2.17 differentiated through the
 // normalisation for quaternions). For a world point p_w,
 //     d p_ct / d gamma_n = dR[n] (p_w - c) + dt[n],

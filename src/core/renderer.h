@@ -44,6 +44,13 @@ class Renderer {
   // cost a page fault per 4 KiB. Channels in the order of render_channel_names (those requested).
   virtual void render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                            RenderStats* stats = nullptr) const = 0;
+  // Whether the renderer can serve `pose` at all: a precomputed table (the Transgraph) covers only the
+  // pose range it was built for. When it cannot, `why` (if non-null) says so in one line. Poses it
+  // covers may still have invalid pixels (channel "valid").
+  virtual bool covers_pose(const Pose& pose, std::string* why = nullptr) const {
+    (void)pose, (void)why;
+    return true;
+  }
   // The same, into a new image.
   Image render(const Imager& imager, const Pose& pose, const RenderRequest& request,
                RenderStats* stats = nullptr) const {

@@ -29,14 +29,15 @@ enum class OptimizerKind { kBFGS, kLBFGS, kNelderMead, kLevenbergMarquardt };
 // "bfgs", "lbfgs", "nelder-mead", "levenberg-marquardt"; throws drrlab::Error naming `what` otherwise.
 OptimizerKind parse_optimizer(const std::string& name, const std::string& what);
 std::string to_string(OptimizerKind kind);
-// Whether the optimizer calls Problem::cost with a gradient / needs Problem::residuals.
+// Whether the optimizer asks for derivatives (the gradient of Problem::cost; for levenberg-marquardt the
+// Jacobian of Problem::residuals) / needs Problem::residuals.
 bool uses_gradient(OptimizerKind kind);
 bool uses_residuals(OptimizerKind kind);
 
 struct Problem {
-  int n = 0;                          // parameters
-  std::vector<double> scale;          // per parameter, > 0: the physical unit of z (see above)
-  std::vector<double> initial_step;   // per parameter, > 0: Nelder-Mead's simplex step (units of x)
+  int n = 0;                         // parameters
+  std::vector<double> scale;         // per parameter, > 0: the physical unit of z (see above)
+  std::vector<double> initial_step;  // per parameter, > 0: Nelder-Mead's simplex step (units of x)
   // The cost to minimise at x (n values). When gradient is non-null, also d cost / dx (n values).
   // Returns false when the cost cannot be evaluated there (outside the renderer's domain): the
   // optimizer treats the point as infeasible (a line search shortens its step, Nelder-Mead sees +inf).
@@ -49,13 +50,13 @@ struct Problem {
 
 struct OptimizerOptions {
   OptimizerKind kind = OptimizerKind::kBFGS;
-  int max_evaluations = 200;          // cost (or residual) calls; the run stops at the budget
+  int max_evaluations = 200;  // cost (or residual) calls; the run stops at the budget
   // Convergence in the scaled variables z: a step shorter than step_tolerance, or a relative cost
   // decrease below cost_tolerance (gradient-based: also |grad_z| below gradient_tolerance).
   double step_tolerance = 1e-3;
   double cost_tolerance = 1e-9;
   double gradient_tolerance = 1e-8;
-  bool trace = false;                 // record OptimizerSummary::trace
+  bool trace = false;  // record OptimizerSummary::trace
 };
 
 struct IterationRecord {
@@ -66,14 +67,17 @@ struct IterationRecord {
 };
 
 struct OptimizerSummary {
-  std::vector<double> x;    // the best point evaluated (Nelder-Mead: the best vertex)
-  double final_cost = 0;    // the cost at x
+  std::vector<double> x;  // the best point evaluated (Nelder-Mead: the best vertex)
+  double final_cost = 0;  // the cost at x
   int evaluations = 0;
   int gradient_evaluations = 0;
   int iterations = 0;
   // "converged", "max_evaluations", or "failed: <why>" (e.g. "failed: line search" or a cost that
   // could not be evaluated at x0).
   std::string termination;
+  // The same in words, for a log: which test converged (e.g. "step 4.2e-11 < step_tolerance 1e-10"),
+  // what the budget stopped, or the library's message. Not meant to be parsed.
+  std::string detail;
   std::vector<IterationRecord> trace;  // options.trace only
   double seconds = 0;
   bool ok() const { return termination == "converged" || termination == "max_evaluations"; }
@@ -81,6 +85,7 @@ struct OptimizerSummary {
 
 // Minimises problem.cost (or 1/2 |residuals|^2) from x0. Throws drrlab::Error on an inconsistent
 // problem (sizes, non-positive scales or steps, a missing function for the optimizer).
-OptimizerSummary minimize(const Problem& problem, const std::vector<double>& x0, const OptimizerOptions& options);
+OptimizerSummary minimize(const Problem& problem, const std::vector<double>& x0,
+                          const OptimizerOptions& options);
 
 }  // namespace drrlab::registration
