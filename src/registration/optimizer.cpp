@@ -497,9 +497,8 @@ void run_line_search(const Problem& problem, const std::vector<double>& x0, cons
   ceres::GradientProblemSolver::Options o;
   o.line_search_direction_type = options.kind == OptimizerKind::kBFGS ? ceres::BFGS : ceres::LBFGS;
   o.line_search_type = ceres::WOLFE;
-  // The first quasi-Newton step is -grad in z, whose length says nothing about the distance to the
-  // minimum (a registration cost changes by ~1e-3 per mm): scale the initial inverse Hessian by
-  // s.y / y.y after the first step (Nocedal & Wright eq. 6.20), and with it every later step.
+  // The inverse Hessian rescaled by s.y / y.y after the first step (Nocedal & Wright eq. 6.20; see the
+  // cost factor below).
   o.use_approximate_eigenvalue_bfgs_scaling = true;
   // Every iteration evaluates at least once, so the budget binds before the iteration limit.
   o.max_num_iterations = options.max_evaluations + 1;
@@ -552,7 +551,7 @@ void run_levenberg_marquardt(const Problem& problem, const std::vector<double>& 
   ceres::Solver::Options o;
   o.minimizer_type = ceres::TRUST_REGION;
   o.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
-  o.linear_solver_type = ceres::DENSE_QR;
+  o.linear_solver_type = ceres::DENSE_NORMAL_CHOLESKY;
   o.max_num_iterations = options.max_evaluations + 1;  // as above: the budget binds first
   o.function_tolerance = 0;
   o.gradient_tolerance = 0;
