@@ -50,7 +50,8 @@ void run_metrics_bench(const MetricsBenchOptions& o) {
                                 {MetricKind::kSLNC, 31},
                                 {MetricKind::kVLNC, 7},
                                 {MetricKind::kVLNC, 11},
-                                {MetricKind::kVLNC, 31}}) {
+                                {MetricKind::kVLNC, 31},
+                                {MetricKind::kGC, 0}}) {
       registration::MetricOptions mo;
       mo.kind = kind;
       mo.window = window;
