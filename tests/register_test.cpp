@@ -11,6 +11,7 @@
 
 #include "core/image.h"
 #include "core/imaging_model.h"
+#include "core/renderer_registry.h"
 #include "tests/test_util.h"
 
 namespace drrlab {
@@ -136,6 +137,22 @@ TEST_F(Register, DerivativeFreeRunsWithTheExactCasterAndGradientRunsRefuseIt) {
   EXPECT_LT(corner_error_mm(res["pose"]["values"].get<std::vector<double>>(), kTruth), 1.0) << res.dump(2);
   j["registration"]["optimizer"] = "bfgs";
   expect_bad(j, {"registration.optimizer", "derivative", "exact"});
+}
+
+TEST_F(Register, TheOpenGlRendererServesTheDerivativeFreeLoop) {
+  // render.method "gl" (OSMesa here) inside the loop: Nelder-Mead from 1 mm / 1 deg per parameter away.
+  if (!RendererRegistry::global().find("gl")) GTEST_SKIP() << "built without DRRLAB_WITH_GL";
+  json j = registration_scene("nelder-mead");
+  j["render"] = {{"method", "gl"}};
+  j["registration"]["max_evaluations"] = 400;
+  j["poses"][0]["values"] = {3.0, -2.0, 2.5, 3.0, -0.5, 2.0};
+  const fs::path out = dir_ / "gl.json";
+  const auto r =
+      run_cli("-q register " + write_scene(dir_, j, "gl_scene.json").string() + " --out " + out.string());
+  ASSERT_EQ(r.exit_code, 0) << r.output;
+  const json res = json::parse(test::read_text(out));
+  EXPECT_EQ(res["gradient_evaluations"], 0);
+  EXPECT_LT(corner_error_mm(res["pose"]["values"].get<std::vector<double>>(), kTruth), 0.3) << res.dump(2);
 }
 
 TEST_F(Register, BadInputIsOneLineExitOneAndNoResultFile) {
