@@ -1,4 +1,6 @@
-# drrlab::calib: imager models and their calibration (a later issue).
-add_library(drrlab_calib INTERFACE)
+# drrlab::calib: imager calibration (seed chapter 6, appendix B, 7.2.1): the estimators in
+# geometry.h (homography DLT, first-order radial distortion, Horn's absolute orientation, pivot
+# calibration); the calibrations and the `drrlab calib` commands build on them.
+add_library(drrlab_calib geometry.cpp)
 add_library(drrlab::calib ALIAS drrlab_calib)
-target_link_libraries(drrlab_calib INTERFACE drrlab::core)
+target_link_libraries(drrlab_calib PUBLIC drrlab::core PRIVATE drrlab::warnings)
