@@ -14,13 +14,13 @@ namespace drrlab {
 using nlohmann::json;
 using namespace strict_json;  // Fields, number, vec3, ... (src/strict_json.h)
 
-namespace {
-
-std::filesystem::path resolve(const std::filesystem::path& scene_file, const std::string& p) {
+std::filesystem::path resolve_scene_path(const std::filesystem::path& scene_file, const std::string& p) {
   std::filesystem::path path(p);
   if (path.is_relative() && scene_file.has_parent_path()) return scene_file.parent_path() / path;
   return path;
 }
+
+namespace {
 
 void parse_volume(const json& j, Scene& scene, const std::string& file) {
   Fields f(j, "volume", file);
@@ -28,7 +28,7 @@ void parse_volume(const json& j, Scene& scene, const std::string& file) {
   const bool has_file = f.has("file"), has_phantom = f.has("phantom");
   if (has_file == has_phantom) f.error("give exactly one of \"file\" and \"phantom\"");
   if (has_file) {
-    vs.file = resolve(scene.file, string(f.required("file"), file, "volume.file"));
+    vs.file = resolve_scene_path(scene.file, string(f.required("file"), file, "volume.file"));
   } else {
     vs.is_phantom = true;
     const json& p = f.required("phantom");
@@ -182,7 +182,7 @@ void parse_render(const json& j, Scene& scene, const std::string& file) {
     }
   }
   if (const json* t = f.optional("transgraph"))
-    r.transgraph = resolve(scene.file, string(*t, file, "render.transgraph"));
+    r.transgraph = resolve_scene_path(scene.file, string(*t, file, "render.transgraph"));
   if (const json* fl = f.optional("fluence")) {
     Fields ff(*fl, "render.fluence", file);
     if (const json* v = ff.optional("f0")) r.fluence_f0 = number(*v, file, "render.fluence.f0");
@@ -208,12 +208,12 @@ void parse_render(const json& j, Scene& scene, const std::string& file) {
 
 void parse_output(const json& j, Scene& scene, const std::string& file) {
   Fields f(j, "output", file);
-  scene.output_path = resolve(scene.file, string(f.required("path"), file, "output.path"));
+  scene.output_path = resolve_scene_path(scene.file, string(f.required("path"), file, "output.path"));
   if (scene.output_path.extension() != ".exr") f.error_at("path", "must end in .exr");
   if (const json* p = f.optional("preview")) {
     Fields pf(*p, "output.preview", file);
     PreviewSpec ps;
-    ps.path = resolve(scene.file, string(pf.required("path"), file, "output.preview.path"));
+    ps.path = resolve_scene_path(scene.file, string(pf.required("path"), file, "output.preview.path"));
     if (ps.path.extension() != ".png") pf.error_at("path", "must end in .png");
     if (const json* c = pf.optional("channel")) ps.channel = string(*c, file, "output.preview.channel");
     if (const json* w = pf.optional("window")) {

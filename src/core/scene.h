@@ -90,6 +90,9 @@ struct Scene {
 // paths. Throws drrlab::Error "<file>: <json.path>: <what is wrong>".
 Scene parse_scene(const nlohmann::json& json, const std::filesystem::path& file);
 Scene read_scene_file(const std::filesystem::path& file);
+// A path field of the scene file `scene_file`: relative paths are relative to its folder (every section's
+// paths: volume.file, render.transgraph, output.path, registration.images.<imager>.path, ...).
+std::filesystem::path resolve_scene_path(const std::filesystem::path& scene_file, const std::string& p);
 // Parses one pose object ({"parameterization", "values", "center"}) as strictly as the scene's
 // poses[n]; `path` is its JSON path in messages ("poses[0]", "transgraph.nominal_pose"). Throws
 // drrlab::Error "<file>: <path>.<field>: <what is wrong>".

@@ -8,6 +8,7 @@
 #include "core/error.h"
 #include "core/image.h"
 #include "core/strict_json.h"
+#include "registration/imaging_chain.h"
 
 namespace drrlab::registration {
 
@@ -16,10 +17,11 @@ using namespace strict_json;
 
 namespace {
 
-std::filesystem::path resolve(const std::filesystem::path& scene_file, const std::string& p) {
-  std::filesystem::path path(p);
-  if (path.is_relative() && scene_file.has_parent_path()) return scene_file.parent_path() / path;
-  return path;
+// The part of a measured EXR for `imager`: the one named after it, else the file's only part; null if none.
+const ExrPart* part_for(const std::vector<ExrPart>& parts, const std::string& imager) {
+  for (const ExrPart& p : parts)
+    if (p.name == imager) return &p;
+  return parts.size() == 1 ? &parts[0] : nullptr;
 }
 
 double positive(const json& v, const std::string& file, const std::string& path) {
@@ -58,10 +60,11 @@ RegistrationSettings parse_registration_settings(const Scene& scene, bool need_i
     Fields e(entry, path, file);
     RegistrationImageSpec spec;
     spec.imager = name;
-    spec.path = resolve(scene.file, string(e.required("path"), file, path + ".path"));
+    spec.path = resolve_scene_path(scene.file, string(e.required("path"), file, path + ".path"));
     if (const json* c = e.optional("channel")) spec.channel = string(*c, file, path + ".channel");
     if (const json* w = e.optional("weight")) spec.weight = positive(*w, file, path + ".weight");
-    if (const json* m = e.optional("mask")) spec.mask = resolve(scene.file, string(*m, file, path + ".mask"));
+    if (const json* m = e.optional("mask"))
+      spec.mask = resolve_scene_path(scene.file, string(*m, file, path + ".mask"));
     if (const json* r = e.optional("roi")) {
       const auto v = numbers(*r, file, path + ".roi", 4);
       std::array<int, 4> roi{};
@@ -137,10 +140,7 @@ std::vector<MeasuredView> read_measured_views(const Scene& scene, const Registra
       fail(what, "measured image of imager \"" + spec.imager + "\" not found (registration.images." +
                      spec.imager + ".path)");
     const std::vector<ExrPart> parts = read_exr(spec.path);
-    const ExrPart* part = nullptr;
-    for (const ExrPart& p : parts)
-      if (p.name == spec.imager) part = &p;
-    if (!part && parts.size() == 1) part = &parts[0];
+    const ExrPart* part = part_for(parts, spec.imager);
     if (!part)
       fail(what, "has " + std::to_string(parts.size()) + " parts and none named \"" + spec.imager + "\"");
     const std::vector<double>* channel = part->image.find(spec.channel);
@@ -165,10 +165,7 @@ std::vector<MeasuredView> read_measured_views(const Scene& scene, const Registra
       if (!std::filesystem::is_regular_file(spec.mask))
         fail(mwhat, "mask not found (registration.images." + spec.imager + ".mask)");
       const std::vector<ExrPart> mparts = read_exr(spec.mask);
-      const ExrPart* mp = nullptr;
-      for (const ExrPart& p : mparts)
-        if (p.name == spec.imager) mp = &p;
-      if (!mp && mparts.size() == 1) mp = &mparts[0];
+      const ExrPart* mp = part_for(mparts, spec.imager);
       const std::vector<double>* m = mp ? mp->image.find("mask") : nullptr;
       if (!m) fail(mwhat, "has no channel \"mask\" for imager \"" + spec.imager + "\"");
       if (mp->image.width != imager.cols || mp->image.height != imager.rows)
@@ -385,19 +382,11 @@ RegistrationResult register_views(const Renderer& renderer, bool renderer_has_de
   return result;
 }
 
-namespace {
-json pose_json(const Pose& pose) {
-  return json{{"parameterization", to_string(pose.parameterization)},
-              {"values", pose.values},
-              {"center", {pose.center_w_mm.x(), pose.center_w_mm.y(), pose.center_w_mm.z()}}};
-}
-}  // namespace
-
 json result_json(const RegistrationResult& result, const RegistrationSettings& settings) {
   const Mat4 T = result.pose.T_ct_w().matrix();
   json Tj = json::array();
   for (int r = 0; r < 4; ++r) Tj.push_back({T(r, 0), T(r, 1), T(r, 2), T(r, 3)});
-  json j{{"pose", pose_json(result.pose)},
+  json j{{"pose", pose_to_json(result.pose)},
          {"T_ct_w", Tj},
          {"final_cost", result.final_cost},
          {"evaluations", result.evaluations},
