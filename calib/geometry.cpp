@@ -90,60 +90,6 @@ HomographyFit fit_homography(const std::vector<Vec2>& from, const std::vector<Ve
   return fit;
 }
 
-Vec2 radial1_distort(const Vec2& u, const Vec2& center, double kappa) {
-  const Vec2 d = u - center;
-  return center + (1.0 + kappa * d.squaredNorm()) * d;
-}
-
-double radial1_max_radius(double kappa) {
-  if (kappa >= 0) return std::numeric_limits<double>::infinity();
-  return (2.0 / 3.0) / std::sqrt(-3.0 * kappa);
-}
-
-Vec2 radial1_undistort(const Vec2& u_distorted, const Vec2& center, double kappa, const std::string& what) {
-  if (!u_distorted.allFinite() || !center.allFinite() || !std::isfinite(kappa)) fail(what, "not finite");
-  const Vec2 dp = u_distorted - center;
-  const double rp = dp.norm();
-  if (rp == 0 || kappa == 0) return u_distorted;
-  const double r_max = radial1_max_radius(kappa);
-  if (rp > r_max)
-    fail(what, "outside the region where eq. 6.4 is invertible: radius " + std::to_string(rp) + " > " +
-                   std::to_string(r_max) + " (kappa " + std::to_string(kappa) + ")");
-  // Newton on f(rho) = rho + kappa rho^3 - rho' from rho = rho'. kappa > 0: f is convex and increasing and
-  // rho' is right of the root, so the iterates decrease monotonically to it. kappa < 0: f is concave and
-  // increasing on [0, 1/sqrt(-3 kappa)], rho' is left of the root (f(rho') = kappa rho'^3 < 0) and below
-  // 2/3 of that bound (f' > 0 there), so the iterates increase monotonically to it.
-  double rho = rp;
-  for (int it = 0; it < 100; ++it) {
-    const double f = rho + kappa * rho * rho * rho - rp, df = 1.0 + 3.0 * kappa * rho * rho;
-    if (!(df > 0)) break;
-    const double step = f / df;
-    rho -= step;
-    if (std::abs(step) <= 1e-15 * std::max(rho, 1e-300)) break;
-  }
-  // Closed form: the real root of kappa rho^3 + rho - rho' = 0 in the monotonic branch (Cardano, or the
-  // trigonometric form for three real roots).
-  const double p = 1.0 / kappa, q = -rp / kappa;  // rho^3 + p rho + q = 0
-  const double disc = q * q / 4 + p * p * p / 27;
-  double closed;
-  if (disc >= 0) {
-    const double s = std::sqrt(disc);
-    closed = std::cbrt(-q / 2 + s) + std::cbrt(-q / 2 - s);
-  } else {  // kappa < 0: three real roots; the smallest positive one is in the monotonic branch
-    const double m = 2 * std::sqrt(-p / 3);
-    const double theta = std::acos(std::clamp(3 * q / (p * m), -1.0, 1.0)) / 3;
-    closed = std::numeric_limits<double>::infinity();
-    for (int k = 0; k < 3; ++k) {
-      const double r = m * std::cos(theta - 2 * M_PI * k / 3);
-      if (r >= -1e-12 * rp && r < closed) closed = std::max(r, 0.0);
-    }
-  }
-  if (!(std::abs(closed - rho) <= 1e-9 * std::max(1.0, rp)))
-    fail(what, "Newton's inverse of eq. 6.4 (" + std::to_string(rho) + ") disagrees with the closed form (" +
-                   std::to_string(closed) + ")");
-  return center + (rho / rp) * dp;
-}
-
 RigidFit absolute_orientation(const std::vector<Vec3>& a, const std::vector<Vec3>& b,
                               const std::string& what) {
   if (a.size() != b.size())

@@ -27,6 +27,8 @@
 #include <string>
 #include <vector>
 
+#include "core/imaging_model.h"
+
 namespace drrlab::calib {
 
 using Vec2 = Eigen::Vector2d;
@@ -48,13 +50,11 @@ Vec2 apply_homography(const Mat3& H, const Vec2& p, const std::string& what = "h
 // The same matrix scaled so that H(2, 2) = 1 (the contract's form); throws when |H(2, 2)| is tiny.
 Mat3 homography_h22_one(const Mat3& H, const std::string& what);
 
-// Eq. 6.4 forward.
-Vec2 radial1_distort(const Vec2& u, const Vec2& center, double kappa);
-// The radius rho' = |u' - c| beyond which eq. 6.4 has no inverse (+inf for kappa >= 0).
-double radial1_max_radius(double kappa);
-// Eq. 6.4 inverted: u with radial1_distort(u) = u_distorted. Throws naming `what` when u_distorted lies
-// beyond radial1_max_radius (kappa < 0), or when Newton and the closed form disagree.
-Vec2 radial1_undistort(const Vec2& u_distorted, const Vec2& center, double kappa, const std::string& what);
+// Eq. 6.4 and its inverse live in the imaging model (core/imaging_model.h), which renders through them.
+using drrlab::radial1_distort;
+using drrlab::radial1_fold_radius;
+using drrlab::radial1_max_radius;
+using drrlab::radial1_undistort;
 
 struct RigidFit {
   Mat3 R = Mat3::Identity();

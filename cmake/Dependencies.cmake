@@ -2,7 +2,7 @@
 find_package(Eigen3 3.4 REQUIRED CONFIG)
 find_package(TBB 2021 REQUIRED CONFIG)
 find_package(OpenEXR 3.1 REQUIRED CONFIG)
-find_package(OpenCV 4.5 REQUIRED COMPONENTS core imgproc imgcodecs)
+find_package(OpenCV 4.5 REQUIRED COMPONENTS core imgproc imgcodecs calib3d features2d)
 find_package(nlohmann_json 3.10 REQUIRED CONFIG)
 find_package(CLI11 2.1 REQUIRED CONFIG)
 find_package(ZLIB REQUIRED)

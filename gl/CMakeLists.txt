@@ -20,7 +20,8 @@ add_library(drrlab_gl STATIC
 add_library(drrlab::gl ALIAS drrlab_gl)
 # libOSMesa and libEGL are opened at run time (gl/context.cpp), only their headers are used here: linked,
 # they would load LLVM into every drrlab process.
-target_link_libraries(drrlab_gl PUBLIC drrlab::core PRIVATE drrlab::warnings ${CMAKE_DL_LIBS})
+target_link_libraries(drrlab_gl PUBLIC drrlab::core PRIVATE drrlab::warnings ${CMAKE_DL_LIBS} opencv_core opencv_imgproc)
+target_include_directories(drrlab_gl PRIVATE ${OpenCV_INCLUDE_DIRS})
 target_include_directories(drrlab_gl PRIVATE ${OSMESA_INCLUDE_DIRS} ${EGL_INCLUDE_DIRS})
 target_include_directories(drrlab_gl PUBLIC ${PROJECT_SOURCE_DIR})
 target_compile_definitions(drrlab_gl PUBLIC DRRLAB_WITH_GL=1)

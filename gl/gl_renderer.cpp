@@ -3,8 +3,10 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <limits>
 
 #include "core/error.h"
+#include "core/opencv.h"
 
 namespace drrlab::gl {
 
@@ -587,8 +589,68 @@ std::vector<double> GlRenderer::recover_U(const RawRender& raw) const {
   return U;
 }
 
+namespace {
+
+// A distorted imager (core/imaging_model.h, Distortion) through a projective pipeline: the ideal flat
+// panel covering the plate points of every pixel, at the nominal pitch, plus one pixel of margin; its
+// render is then resampled (bilinear, cv::remap) at each pixel's plate point. Interpolation makes this
+// an approximation: the exact renderers place one ray per distorted pixel.
+struct PlateGrid {
+  Imager flat;
+  cv::Mat map_c, map_r;  // per distorted pixel: its column and row in `flat` (CV_32F)
+};
+
+PlateGrid plate_grid(const Imager& imager) {
+  const Distortion& d = *imager.distortion;
+  PlateGrid g;
+  g.map_c.create(imager.rows, imager.cols, CV_32F);
+  g.map_r.create(imager.rows, imager.cols, CV_32F);
+  double lo_r = std::numeric_limits<double>::infinity(), hi_r = -lo_r, lo_s = lo_r, hi_s = -lo_r;
+  for (int r = 0; r < imager.rows; ++r)
+    for (int c = 0; c < imager.cols; ++c) {
+      const Eigen::Vector2d p = d.plate_mm(c, r);
+      lo_r = std::min(lo_r, p.x()), hi_r = std::max(hi_r, p.x());
+      lo_s = std::min(lo_s, p.y()), hi_s = std::max(hi_s, p.y());
+    }
+  const int nc = static_cast<int>(std::ceil((hi_r - lo_r) / imager.du_mm)) + 3;
+  const int nr = static_cast<int>(std::ceil((hi_s - lo_s) / imager.dv_mm)) + 3;
+  if (nc > 65536 || nr > 65536) fail(imager.name, "the distorted image's plate region is too large for gl");
+  g.flat = imager;
+  g.flat.distortion.reset();
+  g.flat.cols = nc, g.flat.rows = nr;
+  const double r0 = lo_r - imager.du_mm, s0 = lo_s - imager.dv_mm;  // plate point of flat pixel (0, 0)
+  g.flat.center_w_mm = d.origin_w_mm + (r0 + 0.5 * (nc - 1) * imager.du_mm) * imager.u_w +
+                       (s0 + 0.5 * (nr - 1) * imager.dv_mm) * imager.v_w;
+  for (int r = 0; r < imager.rows; ++r)
+    for (int c = 0; c < imager.cols; ++c) {
+      const Eigen::Vector2d p = d.plate_mm(c, r);
+      g.map_c.at<float>(r, c) = static_cast<float>((p.x() - r0) / imager.du_mm);
+      g.map_r.at<float>(r, c) = static_cast<float>((p.y() - s0) / imager.dv_mm);
+    }
+  return g;
+}
+
+}  // namespace
+
 void GlRenderer::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& out,
                              RenderStats* stats) const {
+  if (imager.distortion) {
+    const PlateGrid g = plate_grid(imager);
+    Image flat;
+    render_into(g.flat, pose, request, flat, stats);
+    out.reset(imager.cols, imager.rows, render_channel_names(request, pose));
+    for (const std::string& name : render_channel_names(request, pose)) {
+      std::vector<double>& src = *flat.find(name);
+      const cv::Mat in(g.flat.rows, g.flat.cols, CV_64F, src.data());
+      cv::Mat res;
+      cv::remap(in, res, g.map_c, g.map_r, cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+      std::vector<double>& dst = *out.find(name);
+      for (int r = 0; r < imager.rows; ++r)
+        for (int c = 0; c < imager.cols; ++c)
+          dst[static_cast<size_t>(r) * imager.cols + c] = res.at<double>(r, c);
+    }
+    return;
+  }
   check_size(imager);  // before the output image is allocated
   out.reset(imager.cols, imager.rows, render_channel_names(request, pose));
   const RawRender raw = render_raw(imager, pose);

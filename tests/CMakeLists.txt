@@ -86,5 +86,10 @@ drrlab_add_test(optimizer quick)
 drrlab_add_test(imaging_chain quick)
 drrlab_add_test(objective quick)
 drrlab_add_test(register quick)
-drrlab_add_test(calib_geometry quick)
-target_link_libraries(calib_geometry_test PRIVATE drrlab::calib)
+# calib/: the estimators, the calibrations and their `drrlab calib` commands (the tests run the CLI).
+foreach(module calib_geometry calib_distortion calib_projection calib_intensity calib_fiducials calib_targets
+               calib_detect)
+  drrlab_add_test(${module} quick)
+  target_link_libraries(${module}_test PRIVATE drrlab::calib)
+  add_dependencies(${module}_test drrlab)
+endforeach()

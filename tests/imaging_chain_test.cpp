@@ -93,6 +93,45 @@ TEST(ImagingChain, CleanChainInvertsExactly) {
   EXPECT_TRUE(max_abs_diff(d.U, U_ct) < 1e-12) << max_abs_diff(d.U, U_ct);
 }
 
+TEST(ImagingChain, GainMapsReplaceTheCalibrationOrTheImager) {
+  // simulation.gain_maps in memory. The parametric model's own maps (imager_gain_maps) change nothing.
+  // Maps with 1.1 Ib and 1.2 k0 as the calibration (step 4 only): U_meas = (k0 U + log 1.1) / (1.2 k0),
+  // the calibration's error in closed form. The same maps as the imager too: the chain inverts again.
+  const Imager im = small_imager();
+  const auto U_ct = random_U(im, 0.0, 6.0);
+  SimulationSettings s;
+  s.vignetting_fraction = 0.3;
+  s.dark_offset_fraction = 0.05;
+  s.k0 = 1.3;
+  s.photons_per_pixel = 1e5;
+  GainMaps maps = imager_gain_maps(im, s);
+  EXPECT_EQ(maps.k0, 1.3);
+  const ParametricGain gain(im, s);
+  EXPECT_EQ(maps.Ib[3 * 41 + 7], gain.Ib(7, 3));
+  EXPECT_EQ(maps.btot[3 * 41 + 7], gain.btot(7));
+  SimulationSettings with = s;
+  with.gain_maps["ap"] = {"maps.json", std::make_shared<GainMaps>(maps)};
+  EXPECT_LT(max_abs_diff(simulate_view(U_ct, im, with, 1).U, U_ct), 1e-12);
+  for (double& x : maps.Ib) x *= 1.1;
+  maps.k0 = 1.2 * s.k0;
+  with.gain_maps["ap"].maps = std::make_shared<GainMaps>(maps);
+  const auto calibrated = simulate_view(U_ct, im, with, 1).U;
+  for (size_t p = 0; p < U_ct.size(); ++p)
+    ASSERT_NEAR(calibrated[p], (s.k0 * U_ct[p] + std::log(1.1)) / (1.2 * s.k0), 1e-12);
+  with.gain_maps_role = GainMapsRole::kImager;
+  EXPECT_LT(max_abs_diff(simulate_view(U_ct, im, with, 1).U, U_ct), 1e-12);
+  EXPECT_EQ(imager_gain_maps(im, with).k0, 1.2 * s.k0);
+  // An imager of another size fails naming the field.
+  Imager other = im;
+  other.cols = 40;
+  test::expect_error([&] { simulate_view(std::vector<double>(40 * 31, 0.0), other, with, 1); },
+                     {"simulation.gain_maps.imagers.ap", "41 x 31"});
+  // to_json writes the section back.
+  const json j = to_json(with);
+  EXPECT_EQ(j["gain_maps"]["role"], "imager");
+  EXPECT_EQ(j["gain_maps"]["imagers"]["ap"], "maps.json");
+}
+
 TEST(ImagingChain, CleanChainWithClutterAddsTheClutterExactly) {
   const Imager im = small_imager();
   const auto U_ct = random_U(im, 0.0, 6.0);

@@ -58,7 +58,7 @@ const std::map<std::string, std::set<std::string>>& allowed() {
       {"oracle", {"core", "oracle", "generated"}},
       {"transgraph", {"core", "reference", "transgraph", "generated"}},
       {"gl", {"core", "gl", "generated"}},
-      {"calib", {"core", "calib", "generated"}},
+      {"calib", {"core", "registration", "calib", "generated"}},  // registration: the optimizers
       {"app",
        {"core", "pipeline", "registration", "reference", "oracle", "transgraph", "gl", "calib", "app",
         "generated"}},

@@ -134,6 +134,21 @@ TransgraphPlan plan_transgraph(const Volume& mu, const Imager& imager, const Tra
       det_box.add(project_to_c0(src, T_tg_w * p_w, what));
       det_corners_tg.push_back(T_tg_w * p_w);
     }
+    // A distorted detector's edges are curves (eq. 6.4 then H): barrel correction bulges them past the
+    // corners, so the whole border decides its extent.
+    if (imager.distortion) {
+      constexpr int kEdge = 16;  // the build's 2 ds + 5 % margin covers the curve between samples
+      for (int k = 1; k < kEdge; ++k) {
+        const double a = static_cast<double>(k) / kEdge;
+        const double c = -0.5 + a * imager.cols, r = -0.5 + a * imager.rows;
+        for (const Vec3& p_w :
+             {imager.pixel_center_w(c, -0.5), imager.pixel_center_w(c, imager.rows - 0.5),
+              imager.pixel_center_w(-0.5, r), imager.pixel_center_w(imager.cols - 0.5, r)}) {
+          det_box.add(project_to_c0(src, T_tg_w * p_w, what));
+          det_corners_tg.push_back(T_tg_w * p_w);
+        }
+      }
+    }
   }
   // Trimming to the detector needs it beyond C0 at every sampled pose (and the source before it).
   bool trim = st.trim_to_detector;

@@ -12,6 +12,7 @@
 
 #include "core/error.h"
 #include "core/hash.h"
+#include "core/strict_json.h"
 #include "drrlab/version.h"
 #include "reference/transgraph/internal.h"
 #include "reference/transgraph/transgraph.h"
@@ -44,13 +45,15 @@ Eigen::Matrix4d json_mat(const json& a) {
 json vec_json(const Vec3& v) { return json::array({v.x(), v.y(), v.z()}); }
 
 json imager_json(const Imager& im) {
-  return {{"name", im.name},
-          {"source", vec_json(im.source_w_mm)},
-          {"center", vec_json(im.center_w_mm)},
-          {"u", vec_json(im.u_w)},
-          {"v", vec_json(im.v_w)},
-          {"pixels", {im.cols, im.rows}},
-          {"spacing", {im.du_mm, im.dv_mm}}};
+  json j = {{"name", im.name},
+            {"source", vec_json(im.source_w_mm)},
+            {"center", vec_json(im.center_w_mm)},
+            {"u", vec_json(im.u_w)},
+            {"v", vec_json(im.v_w)},
+            {"pixels", {im.cols, im.rows}},
+            {"spacing", {im.du_mm, im.dv_mm}}};
+  if (im.distortion) j["distortion"] = strict_json::distortion_to_json(*im.distortion);
+  return j;
 }
 json volume_json(const Volume& mu) {
   json dir = json::array();

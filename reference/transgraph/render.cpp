@@ -315,8 +315,9 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
   // (reference/transgraph/fast_lookup.h), which hands the pixels it cannot decide safely in float back to the
   // float64 code below.
   tgfast::Table fast_table;
-  const bool fast =
-      float32_ && simd_ && P == 0 && !L_ch && tgfast::available() && tgfast::make_table(tb, &fast_table);
+  const bool distorted = imager.distortion.has_value();
+  const bool fast = float32_ && simd_ && P == 0 && !L_ch && !distorted && tgfast::available() &&
+                    tgfast::make_table(tb, &fast_table);
   tgfast::Frame frame{};
   // Tiles of whole rows, at most 16 high: the kernel overlaps up to 16 blocks of a row (a 64-column tile gave
   // it four, and four times the per-call set-up: 10 to 20 % slower), and a pixel row reads about one C0 row
@@ -347,12 +348,15 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
     constexpr TransgraphLayout kLayout = decltype(layout_tag)::value;
     auto pixel = [&](int row, int col) {
       const size_t px = static_cast<size_t>(row) * W + col;
-      const Vec3 p3 = e0 + col * eu + row * ev;
+      // A distorted imager (core/imaging_model.h, Distortion) has no affine pixel centres: each is placed
+      // through the model, and so is its derivative below.
+      const Vec3 p3_w = distorted ? imager.pixel_center_w(col, row) : Vec3::Zero();
+      const Vec3 p3 = distorted ? Vec3(T_tg_w * p3_w) : Vec3(e0 + col * eu + row * ev);
       const Vec3 d = p3 - p0;
       double U = 0, L = 0, grad[4] = {0, 0, 0, 0};
       bool valid = false, has_dU = false;
       // classify_segment on x(t) = xs + t (x3 - xs), support (-1, n) per axis.
-      const Vec3 dx = (x0 + col * xu + row * xv) - xs;
+      const Vec3 dx = distorted ? Vec3(tb.T_idx_tg * p3 - xs) : Vec3((x0 + col * xu + row * xv) - xs);
       double t_in = -std::numeric_limits<double>::infinity(), t_out = std::numeric_limits<double>::infinity();
       bool misses = false;
       for (int ax = 0; ax < 3; ++ax) {
@@ -381,8 +385,12 @@ void TransgraphRenderer::render_table_into(const TransgraphTable& tb, const Imag
           // dq = dp0 + dlam d + lam dd, dU = grad . (dq0.xy, dq1.xy).
           for (size_t n = 0; n < P; ++n) {
             const double* J = dJ.data() + 12 * n;  // D0 xyz, Du xyz, Dv xyz, dp0 xyz
-            const double ddx = J[0] + col * J[3] + row * J[6], ddy = J[1] + col * J[4] + row * J[7],
-                         ddz = J[2] + col * J[5] + row * J[8];
+            double ddx = J[0] + col * J[3] + row * J[6], ddy = J[1] + col * J[4] + row * J[7],
+                   ddz = J[2] + col * J[5] + row * J[8];
+            if (distorted) {
+              const Vec3 dd = R_tg_ct * jac.dp_ct(n, p3_w) - dp0[n];
+              ddx = dd.x(), ddy = dd.y(), ddz = dd.z();
+            }
             const double dlam0 = (-J[11] - lam0 * ddz) * inv_dz, dlam1 = (-J[11] - lam1 * ddz) * inv_dz;
             const double dq0x = J[9] + dlam0 * d.x() + lam0 * ddx, dq0y = J[10] + dlam0 * d.y() + lam0 * ddy;
             const double dq1x = J[9] + dlam1 * d.x() + lam1 * ddx, dq1y = J[10] + dlam1 * d.y() + lam1 * ddy;

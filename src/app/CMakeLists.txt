@@ -10,11 +10,18 @@ add_executable(drrlab
   cmd_simulate.cpp
   cmd_similarity.cpp
   cmd_study.cpp
+  cmd_calib.cpp
+  cmd_calib_distortion.cpp
+  cmd_calib_projection.cpp
+  cmd_calib_intensity.cpp
+  cmd_calib_fiducials.cpp
+  cmd_calib_detect.cpp
   bench/bench_transgraph_report.cpp
   bench/bench_util.cpp
   bench/cmd_bench.cpp
   bench/cmd_bench_smooth.cpp
   bench/cmd_bench_metrics.cpp
+  bench/cmd_bench_calib.cpp
   $<$<BOOL:${DRRLAB_WITH_GL}>:bench/cmd_bench_gl.cpp>
   bench/cmd_bench_transgraph.cpp
   bench/plastimatch.cpp

@@ -1,6 +1,7 @@
 // drrlab: ground-truth DRRs from CT. `drrlab --help` lists the subcommands.
 #include <csignal>
 #include <cstdio>
+#include <functional>
 #include <memory>
 
 #include "app/commands.h"
@@ -50,12 +51,19 @@ int main(int argc, char** argv) {
   drrlab::cli::add_simulate_command(app, common);
   drrlab::cli::add_similarity_command(app, common);
   drrlab::cli::add_study_command(app, common);
+  drrlab::cli::add_calib_command(app, common);
   // Global options are also accepted after the subcommand (drrlab drr s.json --threads 2).
-  for (auto* sub : app.get_subcommands({})) {
-    sub->add_option("--threads", common.threads, "worker threads (default: all cores)")
-        ->check(CLI::Range(0, 4096));
-    sub->add_flag("--quiet,-q", common.quiet, "no progress bar");
-  }
+  // Nested ones too (drrlab calib distortion P.json -q), where the command does not define them itself.
+  std::function<void(CLI::App*)> add_globals = [&](CLI::App* parent) {
+    for (auto* sub : parent->get_subcommands({})) {
+      if (!sub->get_option_no_throw("--threads"))
+        sub->add_option("--threads", common.threads, "worker threads (default: all cores)")
+            ->check(CLI::Range(0, 4096));
+      if (!sub->get_option_no_throw("--quiet")) sub->add_flag("--quiet,-q", common.quiet, "no progress bar");
+      add_globals(sub);
+    }
+  };
+  add_globals(&app);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

@@ -18,6 +18,9 @@ class Error : public std::runtime_error {
 // "context: message" with the context left out when empty.
 [[noreturn]] void fail(const std::string& context, const std::string& message);
 
+// A number for a message: printf's "%.<digits>g" ("nan", "inf" as printf writes them).
+std::string number_text(double v, int digits = 6);
+
 }  // namespace drrlab
 
 #define DRRLAB_CHECK(cond, msg)                                                  \

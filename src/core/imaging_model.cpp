@@ -205,6 +205,121 @@ double rotation_jacobian_condition(const Pose& pose) {
   return sv[0] / sv[2];
 }
 
+Eigen::Vector2d radial1_distort(const Eigen::Vector2d& u, const Eigen::Vector2d& center, double kappa) {
+  const Eigen::Vector2d d = u - center;
+  return center + (1.0 + kappa * d.squaredNorm()) * d;
+}
+
+double radial1_max_radius(double kappa) {
+  if (kappa >= 0) return std::numeric_limits<double>::infinity();
+  return (2.0 / 3.0) / std::sqrt(-3.0 * kappa);
+}
+
+double radial1_fold_radius(double kappa) {
+  if (kappa >= 0) return std::numeric_limits<double>::infinity();
+  return 1.0 / std::sqrt(-3.0 * kappa);
+}
+
+Eigen::Vector2d radial1_undistort(const Eigen::Vector2d& u_distorted, const Eigen::Vector2d& center,
+                                  double kappa, const std::string& what) {
+  if (!u_distorted.allFinite() || !center.allFinite() || !std::isfinite(kappa)) fail(what, "not finite");
+  const Eigen::Vector2d dp = u_distorted - center;
+  const double rp = dp.norm();
+  if (rp == 0 || kappa == 0) return u_distorted;
+  const double r_max = radial1_max_radius(kappa);
+  if (rp > r_max)
+    fail(what, "outside the region where eq. 6.4 is invertible: radius " + std::to_string(rp) + " > " +
+                   std::to_string(r_max) + " (kappa " + std::to_string(kappa) + ")");
+  // Newton on f(rho) = rho + kappa rho^3 - rho' from rho = rho'. kappa > 0: f is convex and increasing and
+  // rho' is right of the root, so the iterates decrease monotonically to it. kappa < 0: f is concave and
+  // increasing on [0, 1/sqrt(-3 kappa)], rho' is left of the root (f(rho') = kappa rho'^3 < 0) and below
+  // 2/3 of that bound (f' > 0 there), so the iterates increase monotonically to it.
+  double rho = rp;
+  for (int it = 0; it < 100; ++it) {
+    const double f = rho + kappa * rho * rho * rho - rp, df = 1.0 + 3.0 * kappa * rho * rho;
+    if (!(df > 0)) break;
+    const double step = f / df;
+    rho -= step;
+    if (std::abs(step) <= 1e-15 * std::max(rho, 1e-300)) break;
+  }
+  // Closed form: the root of kappa rho^3 + rho - rho' = 0 in the monotonic branch, in the hyperbolic
+  // (kappa > 0, one real root) and trigonometric (kappa < 0, the root of least magnitude) forms of
+  // Cardano's solution, written in kappa and rho' so that they keep full relative accuracy for any
+  // |kappa| rho'^2 (the textbook sum of two cube roots cancels catastrophically when it is small):
+  //   kappa > 0:  rho = 2 / sqrt(3 kappa) sinh(asinh(3/2 rho' sqrt(3 kappa)) / 3)
+  //   kappa < 0:  rho = 2 / sqrt(-3 kappa) sin(asin(3/2 rho' sqrt(-3 kappa)) / 3), the asin argument
+  //               reaching 1 exactly at rho' = radial1_max_radius.
+  double closed;
+  if (kappa > 0) {
+    const double s = std::sqrt(3.0 * kappa);
+    closed = (2.0 / s) * std::sinh(std::asinh(1.5 * rp * s) / 3.0);
+  } else {
+    const double s = std::sqrt(-3.0 * kappa);
+    closed = (2.0 / s) * std::sin(std::asin(std::min(1.0, 1.5 * rp * s)) / 3.0);
+  }
+  if (!(std::abs(closed - rho) <= 1e-9 * std::max(1.0, rp)))
+    fail(what, "Newton's inverse of eq. 6.4 (" + std::to_string(rho) + ") disagrees with the closed form (" +
+                   std::to_string(closed) + ")");
+  return center + (rho / rp) * dp;
+}
+
+Eigen::Vector2d Distortion::image_px(const Eigen::Vector2d& plate, const std::string& what) const {
+  if (!plate.allFinite()) fail(what, "the plate point is not finite");
+  const Eigen::Vector3d h = H.inverse() * Eigen::Vector3d(plate.x(), plate.y(), 1.0);
+  if (!(std::abs(h.z()) > 1e-12 * h.head<2>().norm()))
+    fail(what, "the plate point maps to infinity through H^-1");
+  const Eigen::Vector2d up = h.head<2>() / h.z();
+  const Eigen::Vector2d u = radial1_undistort(up, center_px, kappa, what);
+  return (u - Eigen::Vector2d::Constant(px_offset)) / px_scale;
+}
+
+Distortion Distortion::binned(int b) const {
+  Distortion out = *this;
+  out.px_offset = px_offset + px_scale * 0.5 * (b - 1);
+  out.px_scale = px_scale * b;
+  return out;
+}
+
+void Distortion::validate(int cols, int rows, const std::string& what) const {
+  if (!std::isfinite(kappa)) fail(what, "kappa: not finite");
+  if (!center_px.allFinite()) fail(what, "center_px: not finite");
+  if (!H.allFinite()) fail(what, "H: not finite");
+  if (!origin_w_mm.allFinite()) fail(what, "the plate origin is not finite");
+  if (!(std::abs(H(2, 2) - 1.0) <= 1e-12)) fail(what, "H: H[2][2] must be 1 (the contract's scale)");
+  const Eigen::JacobiSVD<Eigen::Matrix3d> svd(H);
+  const Eigen::Vector3d sv = svd.singularValues();
+  if (!(sv(2) > 1e-12 * sv(0))) fail(what, "H: singular (no inverse)");
+  if (!(std::isfinite(px_scale) && px_scale > 0 && std::isfinite(px_offset)))
+    fail(what, "the pixel binning is not usable");
+  // The image's extreme pixels, in the calibrated image's pixels: eq. 6.4 must be one-to-one there
+  // (|d| below the fold radius: the corner farthest from the centre decides), and H must keep every
+  // corrected pixel on the finite side of its horizon (w > 0; w is affine in the corrected position,
+  // whose image of the rectangle is star-shaped about the centre, so the border decides).
+  const double c0 = px_offset, c1 = px_scale * (cols - 1) + px_offset;
+  const double r0 = px_offset, r1 = px_scale * (rows - 1) + px_offset;
+  const double fold = radial1_fold_radius(kappa);
+  for (double c : {c0, c1})
+    for (double r : {r0, r1}) {
+      const double rho = (Eigen::Vector2d(c, r) - center_px).norm();
+      if (!(rho < fold))
+        fail(what, "kappa " + std::to_string(kappa) + " folds the image: pixel (" + std::to_string(c) + ", " +
+                       std::to_string(r) + ") lies " + std::to_string(rho) +
+                       " px from center_px, beyond 1/sqrt(-3 kappa) = " + std::to_string(fold) +
+                       " px where eq. 6.4 stops being one-to-one");
+    }
+  auto w_at = [&](double c, double r) {
+    const Eigen::Vector2d up = radial1_distort(Eigen::Vector2d(c, r), center_px, kappa);
+    return H(2, 0) * up.x() + H(2, 1) * up.y() + H(2, 2);
+  };
+  const int steps = 64;
+  for (int n = 0; n <= steps; ++n) {
+    const double a = static_cast<double>(n) / steps;
+    const double c = c0 + a * (c1 - c0), r = r0 + a * (r1 - r0);
+    for (double w : {w_at(c, r0), w_at(c, r1), w_at(c0, r), w_at(c1, r)})
+      if (!(w > 0)) fail(what, "H sends part of the image to infinity or behind it (w <= 0 on the border)");
+  }
+}
+
 void Imager::validate(const std::string& what) const {
   if (!all_finite(source_w_mm)) fail(what, "source is not finite");
   if (!all_finite(center_w_mm)) fail(what, "detector.center is not finite");
@@ -221,6 +336,18 @@ void Imager::validate(const std::string& what) const {
                    std::to_string(rows) + ")");
   if (!(du_mm > 0.0) || !(dv_mm > 0.0) || !std::isfinite(du_mm) || !std::isfinite(dv_mm))
     fail(what, "spacing must be finite and positive");
+  if (distortion) distortion->validate(cols, rows, what + ".distortion");
+}
+
+Distortion radial_distortion_on(const Imager& im, double kappa, const Eigen::Vector2d& center_px) {
+  Distortion d;
+  d.kappa = kappa;
+  d.center_px = center_px;
+  d.H = Eigen::Vector3d(im.du_mm, im.dv_mm, 1.0).asDiagonal();
+  Imager flat = im;
+  flat.distortion.reset();
+  d.origin_w_mm = flat.pixel_center_w(0, 0);
+  return d;
 }
 
 Imager imager_from_pinhole(const std::string& name, double f_mm, double r0_mm, double s0_mm, int cols,

@@ -40,11 +40,28 @@
 //   Both forms therefore render through the same code; they agree to rounding of the
 //   pixel positions (~1e-13 mm).
 //
+// Image distortion (scene-v1 extension `imagers[].distortion`, seed eq. 6.1-6.5)
+//   An image intensifier bends the image: pixel (c, r) of the image does not see the point of
+//   the flat panel above. The seed's model, calibrated by `drrlab calib distortion`, maps an
+//   image pixel to the imager surface ("plate") in two steps:
+//       eq. 6.4  [c', r'] = [u0, v0] + (1 + kappa |d|^2) d,   d = [c, r] - [u0, v0]   (pixels)
+//       eq. 6.5  [p, q, w] = H [c', r', 1],  (r_mm, s_mm) = (p / w, q / w)           (mm)
+//   and the plate point is placed on the detector plane from the pixel-(0, 0) centre of the
+//   undistorted imager: P = P_00 + r_mm u + s_mm v. So the identity model is kappa = 0,
+//   H = diag(du, dv, 1), and for the pinhole form (r_mm, s_mm) are eq. 6.13's detector
+//   coordinates. Every renderer places its rays through Imager::pixel_center_w and so through
+//   the model. The forward map above is explicit; its inverse (plate -> pixel, for corrected
+//   images and `calib map --inverse`) solves eq. 6.4 by Newton with a closed-form check and is
+//   an error outside the radius 1 / sqrt(-3 kappa) (kappa < 0) where eq. 6.4 stops being
+//   one-to-one. A scene whose image reaches past that radius, or whose H sends a pixel of the
+//   image to infinity, is rejected when it is read.
+//
 // Units: mm and degrees at the interface, radians inside, mu in 1/mm.
 #pragma once
 
 #include <Eigen/Geometry>
 #include <array>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -129,6 +146,45 @@ double rotation_jacobian_condition(const Pose& pose);
 // Imagers
 // ---------------------------------------------------------------------------------
 
+// Eq. 6.4 applied to pixel position u about `center` (the seed's correction of a measured
+// position: distorted image -> undistorted).
+Eigen::Vector2d radial1_distort(const Eigen::Vector2d& u, const Eigen::Vector2d& center, double kappa);
+// The radius |u' - c| beyond which eq. 6.4 has no inverse: (2/3) / sqrt(-3 kappa) for kappa < 0,
+// +inf otherwise. The corresponding radius of u is 1 / sqrt(-3 kappa) (radial1_fold_radius).
+double radial1_max_radius(double kappa);
+double radial1_fold_radius(double kappa);
+// Eq. 6.4 inverted: u with radial1_distort(u) = u_distorted (Newton, checked against Cardano's
+// closed form). Throws naming `what` beyond radial1_max_radius or when the two disagree.
+Eigen::Vector2d radial1_undistort(const Eigen::Vector2d& u_distorted, const Eigen::Vector2d& center,
+                                  double kappa, const std::string& what);
+
+struct Distortion {
+  double kappa = 0;                                     // 1 / px^2
+  Eigen::Vector2d center_px = Eigen::Vector2d::Zero();  // (u0, v0): column, row
+  Eigen::Matrix3d H = Eigen::Matrix3d::Identity();      // corrected pixel -> plate mm, H(2, 2) = 1
+  // The plate's origin: the undistorted pixel-(0, 0) centre (set from the imager when it is read).
+  Vec3 origin_w_mm = Vec3::Zero();
+  // An image binned b-fold (registration pyramids) sees pixel (c, r) of the calibrated image at
+  // (px_scale c + px_offset, px_scale r + px_offset) with px_scale = b, px_offset = (b - 1) / 2.
+  double px_scale = 1, px_offset = 0;
+
+  // Pixel of this image -> pixel of the calibrated image -> eq. 6.4 -> eq. 6.5.
+  Eigen::Vector2d plate_mm(double c, double r) const {
+    const Eigen::Vector2d u(px_scale * c + px_offset, px_scale * r + px_offset);
+    const Eigen::Vector2d up = radial1_distort(u, center_px, kappa);
+    const Eigen::Vector3d h = H * Eigen::Vector3d(up.x(), up.y(), 1.0);
+    return Eigen::Vector2d(h.x() / h.z(), h.y() / h.z());
+  }
+  // The inverse: the pixel of this image that sees plate point `plate`. Throws naming `what`
+  // outside the invertible region or where H^-1 sends the point to infinity.
+  Eigen::Vector2d image_px(const Eigen::Vector2d& plate, const std::string& what) const;
+  // The same model for the b-fold binned image (b >= 1).
+  Distortion binned(int b) const;
+  // Throws naming `what` unless the model is usable over a cols x rows image: finite, H
+  // invertible with H(2, 2) = 1, every pixel inside the fold radius, w > 0 over the image.
+  void validate(int cols, int rows, const std::string& what) const;
+};
+
 struct Imager {
   std::string name;
   Vec3 source_w_mm = Vec3::Zero();
@@ -144,11 +200,21 @@ struct Imager {
   // lying in it; they are still well defined).
   void validate(const std::string& what) const;
 
-  // Centre of pixel (c, r) in W (see the header comment).
+  std::optional<Distortion> distortion;  // none: the ideal flat panel
+
+  // Centre of pixel (c, r) in W (see the header comment), through the distortion if any.
   Vec3 pixel_center_w(double c, double r) const {
+    if (distortion) {
+      const Eigen::Vector2d p = distortion->plate_mm(c, r);
+      return distortion->origin_w_mm + p.x() * u_w + p.y() * v_w;
+    }
     return center_w_mm + ((c - 0.5 * (cols - 1)) * du_mm) * u_w + ((r - 0.5 * (rows - 1)) * dv_mm) * v_w;
   }
 };
+
+// Eq. 6.4 alone on an imager's own pixel grid: kappa about center_px, H = diag(du, dv, 1), the plate's
+// origin at the imager's (undistorted) pixel (0, 0). A synthetic image intensifier for tests and targets.
+Distortion radial_distortion_on(const Imager& im, double kappa, const Eigen::Vector2d& center_px);
 
 // Pinhole form of eq. 6.13 converted to a flat-panel imager (see the header comment).
 // Throws naming `what` if f <= 0 or T_w_s is not rigid (rotation orthonormal to 1e-9,

@@ -84,7 +84,8 @@ void parse_volume(const json& j, Scene& scene, const std::string& file) {
   f.finish();
 }
 
-Imager parse_imager(const json& j, size_t index, const std::string& file) {
+Imager parse_imager(const json& j, size_t index, const std::string& file,
+                    const std::filesystem::path& scene_file) {
   const std::string path = "imagers[" + std::to_string(index) + "]";
   Fields f(j, path, file);
   Imager im;
@@ -137,6 +138,28 @@ Imager parse_imager(const json& j, size_t index, const std::string& file) {
       for (int n = 0; n < 16; ++n) T(n / 4, n % 4) = vals[n];
     }
     im = imager_from_pinhole(im.name, fm, r0, s0, c, r, du, dv, T, file + ": " + path);
+    im.validate(file + ": " + path);
+  }
+  if (const json* d = f.optional("distortion")) {
+    // Inline ({"kappa", "center_px", "H"}) or the path of a `drrlab calib distortion` MODEL.json.
+    Distortion model;
+    if (d->is_string()) {
+      const std::filesystem::path model_file =
+          resolve_scene_path(scene_file, string(*d, file, path + ".distortion"));
+      std::ifstream in(model_file);
+      if (!in) fail(file, path + ".distortion: cannot open " + model_file.string());
+      json mj;
+      try {
+        mj = json::parse(in);
+      } catch (const json::exception& e) {
+        fail(model_file.string(), std::string("not valid JSON: ") + e.what());
+      }
+      model = distortion_from_json(mj, model_file.string(), "model", true);
+    } else {
+      model = distortion_from_json(*d, file, path + ".distortion", false);
+    }
+    model.origin_w_mm = im.pixel_center_w(0, 0);  // the undistorted pixel-(0, 0) centre
+    im.distortion = model;
     im.validate(file + ": " + path);
   }
   f.finish();
@@ -285,7 +308,7 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
   if (!imagers.is_array() || imagers.empty()) f.error_at("imagers", "must be a non-empty array");
   std::set<std::string> names;
   for (size_t n = 0; n < imagers.size(); ++n) {
-    scene.imagers.push_back(parse_imager(imagers[n], n, file));
+    scene.imagers.push_back(parse_imager(imagers[n], n, file, scene.file));
     if (!names.insert(scene.imagers.back().name).second)
       fail(file, "imagers[" + std::to_string(n) + "].name: duplicate imager name \"" +
                      scene.imagers.back().name + "\"");

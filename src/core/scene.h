@@ -11,6 +11,9 @@
 //   render.fluence              {"f0": 1.0, "r0_mm": 1000.0} for eq. 3.7
 //   output.preview              {"path": "a.png", "channel": "U", "window": [lo, hi]}
 //   attenuation.mu_air_per_mm   attenuation of air outside the volume (default 0, >= 0)
+//   imagers[].distortion        the imager's distortion (core/imaging_model.h, seed eq. 6.1-6.5):
+//                               {"kappa", "center_px", "H"} inline, or the path of the MODEL.json that
+//                               `drrlab calib distortion` writes
 #pragma once
 
 #include <array>

@@ -1,6 +1,8 @@
 #include "core/strict_json.h"
 
+#include <algorithm>
 #include <cmath>
+#include <fstream>
 
 #include "core/error.h"
 
@@ -75,6 +77,51 @@ std::string string(const json& v, const std::string& file, const std::string& pa
 bool boolean(const json& v, const std::string& file, const std::string& path) {
   if (!v.is_boolean()) fail(file, path + ": must be true or false");
   return v.get<bool>();
+}
+
+json read_json_file(const std::string& file) {
+  std::ifstream in(file, std::ios::binary);
+  if (!in) fail(file, "cannot open the file");
+  try {
+    return json::parse(in);
+  } catch (const json::exception& e) {
+    std::string msg = e.what();
+    std::replace(msg.begin(), msg.end(), '\n', ' ');
+    fail(file, "not valid JSON: " + msg);
+  }
+}
+
+Distortion distortion_from_json(const json& j, const std::string& file, const std::string& path,
+                                bool other_keys_allowed) {
+  Fields f(j, path, file);
+  Distortion d;
+  if (const json* m = f.optional("model")) {
+    const std::string name = string(*m, file, path + ".model");
+    if (name != "radial1-homography")
+      f.error_at("model", "unknown distortion model \"" + name + "\" (known: \"radial1-homography\")");
+  }
+  d.kappa = number(f.required("kappa"), file, path + ".kappa");
+  const auto c = numbers(f.required("center_px"), file, path + ".center_px", 2);
+  d.center_px = Eigen::Vector2d(c[0], c[1]);
+  const json& h = f.required("H");
+  if (!h.is_array() || h.size() != 3) f.error_at("H", "must be 3 rows of 3 numbers");
+  for (int r = 0; r < 3; ++r) {
+    const auto row = numbers(h[r], file, path + ".H[" + std::to_string(r) + "]", 3);
+    for (int k = 0; k < 3; ++k) d.H(r, k) = row[k];
+  }
+  if (!(std::abs(d.H(2, 2) - 1.0) <= 1e-12)) fail(file, path + ".H[2][2]: must be 1");
+  d.H(2, 2) = 1.0;
+  if (!other_keys_allowed) f.finish();
+  return d;
+}
+
+json distortion_to_json(const Distortion& d) {
+  json H = json::array();
+  for (int r = 0; r < 3; ++r) H.push_back({d.H(r, 0), d.H(r, 1), d.H(r, 2)});
+  return {{"model", "radial1-homography"},
+          {"kappa", d.kappa},
+          {"center_px", {d.center_px.x(), d.center_px.y()}},
+          {"H", H}};
 }
 
 }  // namespace drrlab::strict_json

@@ -44,4 +44,16 @@ Vec3 vec3(const json& v, const std::string& file, const std::string& path);
 std::string string(const json& v, const std::string& file, const std::string& path);
 bool boolean(const json& v, const std::string& file, const std::string& path);
 
+// A whole JSON file; throws naming the file when it cannot be read or parsed (one line).
+json read_json_file(const std::string& file);
+
+// The distortion model (core/imaging_model.h) from its JSON object, the contract's MODEL.json
+// form (../shared/calib-v1.md): {"model": "radial1-homography", "kappa", "center_px", "H"}.
+// `other_keys_allowed`: MODEL.json's other fields (rms_mm, ...) are ignored (a model file);
+// otherwise (inline in a scene) only "model" is allowed besides the three. origin_w_mm is left 0.
+Distortion distortion_from_json(const json& j, const std::string& file, const std::string& path,
+                                bool other_keys_allowed);
+// {"model": "radial1-homography", "kappa", "center_px", "H"} (H with H[2][2] = 1).
+json distortion_to_json(const Distortion& d);
+
 }  // namespace drrlab::strict_json

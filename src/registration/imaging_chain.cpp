@@ -8,6 +8,7 @@
 #include <limits>
 #include <random>
 
+#include "core/atomic_file.h"
 #include "core/error.h"
 #include "core/renderer.h"
 #include "core/renderer_registry.h"
@@ -206,7 +207,186 @@ Clutter parse_clutter(const json& j, const std::string& file) {
 
 json vec_json(const Vec3& v) { return json::array({v.x(), v.y(), v.z()}); }
 
+const char* to_string(GainMapsRole role) { return role == GainMapsRole::kImager ? "imager" : "calibration"; }
+
+// simulation.gain_maps: {"role": "calibration" | "imager", "imagers": {"<imager name>": "maps.json"}}, each
+// maps file read now, of its imager's size and valid at every pixel (the chain has no other gain there).
+void parse_gain_maps(const json& j, const Scene& scene, SimulationSettings& s) {
+  const std::string file = scene.file.string();
+  Fields f(j, "simulation.gain_maps", file);
+  if (const json* r = f.optional("role")) {
+    const std::string role = strict_json::string(*r, file, f.child("role"));
+    if (role == "calibration")
+      s.gain_maps_role = GainMapsRole::kCalibration;
+    else if (role == "imager")
+      s.gain_maps_role = GainMapsRole::kImager;
+    else
+      f.error_at("role", "must be \"calibration\" or \"imager\", got \"" + role + "\"");
+  }
+  const json& imagers = f.required("imagers");
+  if (!imagers.is_object() || imagers.empty())
+    f.error_at("imagers",
+               "must be an object {\"<imager name>\": \"<maps.json>\"} naming at least one imager");
+  for (auto it = imagers.begin(); it != imagers.end(); ++it) {
+    const std::string path = f.child("imagers") + "." + it.key();
+    const std::string value = strict_json::string(it.value(), file, path);
+    const auto im = std::find_if(scene.imagers.begin(), scene.imagers.end(),
+                                 [&](const Imager& x) { return x.name == it.key(); });
+    if (im == scene.imagers.end()) fail(file, path + ": the scene has no imager \"" + it.key() + "\"");
+    GainMapsSource source;
+    source.path = resolve_scene_path(scene.file, value).string();
+    auto maps = std::make_shared<GainMaps>(read_gain_maps(source.path, file + ": " + path));
+    if (maps->cols != im->cols || maps->rows != im->rows)
+      fail(file, path + ": " + source.path + " holds " + std::to_string(maps->cols) + " x " +
+                     std::to_string(maps->rows) + " maps, the imager has " + std::to_string(im->cols) +
+                     " x " + std::to_string(im->rows) + " pixels");
+    if (const int64_t bad = maps->invalid_count(); bad > 0)
+      fail(file, path + ": " + source.path + " has " + std::to_string(bad) +
+                     " pixels the calibration rejected (valid = 0): the chain needs a gain at every pixel");
+    source.maps = std::move(maps);
+    s.gain_maps[it.key()] = std::move(source);
+  }
+  f.finish();
+}
+
 }  // namespace
+
+// ---------------------------------------------------------------------------------
+// The gain model
+// ---------------------------------------------------------------------------------
+
+int64_t GainMaps::invalid_count() const {
+  return static_cast<int64_t>(std::count(valid.begin(), valid.end(), uint8_t{0}));
+}
+
+ParametricGain::ParametricGain(const Imager& imager, const SimulationSettings& s)
+    : imager_(imager),
+      N0_(s.photons_per_pixel),
+      r0_sq_((imager.center_w_mm - imager.source_w_mm).squaredNorm()),
+      half_c_(0.5 * (imager.cols - 1)),
+      half_r_(0.5 * (imager.rows - 1)),
+      offset_(s.dark_offset_fraction * s.photons_per_pixel) {
+  const double rho_corner_sq =
+      half_c_ * imager.du_mm * half_c_ * imager.du_mm + half_r_ * imager.dv_mm * half_r_ * imager.dv_mm;
+  vignetting_ = rho_corner_sq > 0 ? s.vignetting_fraction / rho_corner_sq : 0.0;
+}
+
+GainMaps imager_gain_maps(const Imager& imager, const SimulationSettings& s) {
+  if (s.gain_maps_role == GainMapsRole::kImager)
+    if (const auto it = s.gain_maps.find(imager.name); it != s.gain_maps.end()) return *it->second.maps;
+  const ParametricGain gain(imager, s);
+  GainMaps m;
+  m.cols = imager.cols;
+  m.rows = imager.rows;
+  m.k0 = s.k0;
+  m.Ib.resize(m.pixels());
+  m.btot.resize(m.pixels());
+  tbb::parallel_for(0, imager.rows, [&](int r) {
+    for (int c = 0; c < imager.cols; ++c) {
+      const size_t p = static_cast<size_t>(r) * imager.cols + c;
+      m.Ib[p] = gain.Ib(c, r);
+      m.btot[p] = gain.btot(c);
+    }
+  });
+  return m;
+}
+
+namespace {
+
+// The maps' EXR path in the model JSON: relative to the JSON's folder when it lies inside it.
+std::string maps_reference(const std::filesystem::path& model_json, const std::filesystem::path& maps_exr) {
+  const std::filesystem::path base = std::filesystem::absolute(model_json).parent_path().lexically_normal();
+  const std::filesystem::path exr = std::filesystem::absolute(maps_exr).lexically_normal();
+  const std::filesystem::path rel = exr.lexically_relative(base);
+  return rel.empty() ? exr.string() : rel.string();
+}
+
+}  // namespace
+
+GainMaps read_gain_maps(const std::filesystem::path& model_json, const std::string& what) {
+  const std::string file = model_json.string();
+  auto bad = [&](const std::string& msg) { fail(what, file + ": " + msg); };
+  json j;
+  try {
+    j = strict_json::read_json_file(file);
+  } catch (const Error& e) {
+    fail(what, e.what());
+  }
+  if (!j.is_object()) bad("must be a JSON object (a gain-maps model written by drrlab calib intensity)");
+  GainMaps m;
+  try {
+    if (!j.contains("model")) bad("model: missing required field");
+    const std::string model = strict_json::string(j["model"], file, "model");
+    if (model != "gain-maps-1") bad("model: must be \"gain-maps-1\", got \"" + model + "\"");
+    if (!j.contains("k0")) bad("k0: missing required field");
+    m.k0 = strict_json::number(j["k0"], file, "k0");
+    if (!(m.k0 > 0)) bad("k0: must be > 0");
+    if (!j.contains("pixels")) bad("pixels: missing required field");
+    const std::vector<double> px = strict_json::numbers(j["pixels"], file, "pixels", 2);
+    if (!j.contains("maps")) bad("maps: missing required field");
+    const std::string maps = strict_json::string(j["maps"], file, "maps");
+    const std::filesystem::path exr = resolve_scene_path(model_json, maps);
+    const std::vector<ExrPart> parts = read_exr(exr);
+    if (parts.size() != 1) bad("maps: " + exr.string() + " must hold one part");
+    const Image& im = parts[0].image;
+    if (im.width != px[0] || im.height != px[1])
+      bad("pixels: [" + json(px[0]).dump() + ", " + json(px[1]).dump() + "] but " + exr.string() + " is " +
+          std::to_string(im.width) + " x " + std::to_string(im.height));
+    m.cols = im.width;
+    m.rows = im.height;
+    for (const char* name : {"Ib", "btot", "valid"})
+      if (!im.find(name)) bad("maps: " + exr.string() + " has no channel " + name);
+    m.Ib = im.channel("Ib");
+    m.btot = im.channel("btot");
+    const std::vector<double>& valid = im.channel("valid");
+    m.valid.resize(m.pixels());
+    for (size_t p = 0; p < m.pixels(); ++p) {
+      m.valid[p] = valid[p] != 0.0 ? 1 : 0;
+      if (m.valid[p] && !(std::isfinite(m.Ib[p]) && m.Ib[p] > 0 && std::isfinite(m.btot[p])))
+        bad("maps: " + exr.string() + ": pixel (" + std::to_string(p % m.cols) + ", " +
+            std::to_string(p / m.cols) + ") is valid but Ib = " + json(m.Ib[p]).dump() +
+            ", btot = " + json(m.btot[p]).dump() + " (Ib must be finite and > 0, btot finite)");
+    }
+  } catch (const Error& e) {
+    const std::string msg = e.what();
+    if (msg.rfind(what, 0) == 0) throw;
+    fail(what, msg);
+  }
+  return m;
+}
+
+void write_gain_maps(const std::filesystem::path& model_json, const std::filesystem::path& maps_exr,
+                     const GainMaps& maps, json summary,
+                     const std::vector<std::pair<std::string, std::vector<double>>>& extra_channels,
+                     const std::string& part_name) {
+  DRRLAB_CHECK(maps.Ib.size() == maps.pixels() && maps.btot.size() == maps.pixels(), "map sizes");
+  ExrPart part;
+  part.name = part_name;
+  part.image = Image(maps.cols, maps.rows);
+  part.image.names = {"Ib", "btot", "valid"};
+  std::vector<double> valid(maps.pixels(), 1.0);
+  for (size_t p = 0; p < maps.pixels(); ++p) valid[p] = maps.is_valid(p) ? 1.0 : 0.0;
+  part.image.channels = {maps.Ib, maps.btot, std::move(valid)};
+  for (const auto& [name, values] : extra_channels) {
+    DRRLAB_CHECK(values.size() == maps.pixels(), "extra channel " + name);
+    part.image.names.push_back(name);
+    part.image.channels.push_back(values);
+  }
+  part.attributes["drrlab.k0"] = json(maps.k0).dump();
+  summary["model"] = "gain-maps-1";
+  summary["maps"] = maps_reference(model_json, maps_exr);
+  summary["k0"] = maps.k0;
+  summary["pixels"] = {maps.cols, maps.rows};
+  const std::string text = summary.dump(2) + "\n";
+  write_exr(maps_exr, {part});
+  try {
+    write_file_atomically(model_json, text, "gain-maps model");
+  } catch (...) {  // both files or neither
+    std::error_code ec;
+    std::filesystem::remove(maps_exr, ec);
+    throw;
+  }
+}
 
 SimulationSettings parse_simulation_settings(const Scene& scene) {
   SimulationSettings s;
@@ -249,6 +429,7 @@ SimulationSettings parse_simulation_settings(const Scene& scene) {
   else
     s.clutter_objects = default_clutter(scene);
   s.clamp_counts = number_in(f, "clamp_counts", s.clamp_counts, 0.0, true, kInf, false, "photon counts");
+  if (const json* g = f.optional("gain_maps")) parse_gain_maps(*g, scene, s);
   f.finish();
   // The method must be able to render what the scene images.
   using Input = MethodCapabilities::Input;
@@ -278,20 +459,26 @@ json to_json(const SimulationSettings& s) {
                           {"semi_axes_mm", vec_json(e.semi_axes_mm)},
                           {"rotation_deg", vec_json(e.rotation_deg)},
                           {"density_per_mm", e.density_per_mm}});
-  return {{"method", s.method},
-          {"step_voxels", s.step_voxels},
-          {"seed", s.seed},
-          {"photons_per_pixel", s.photons_per_pixel},
-          {"k0", s.k0},
-          {"vignetting_fraction", s.vignetting_fraction},
-          {"dark_offset_fraction", s.dark_offset_fraction},
-          {"poisson_noise", s.poisson_noise},
-          {"bias", s.bias},
-          {"bias_gain_amplitude", s.bias_gain_amplitude},
-          {"bias_offset_fraction", s.bias_offset_fraction},
-          {"clutter", s.clutter},
-          {"clutter_objects", {{"boxes", boxes}, {"wires", wires}, {"ellipsoids", ellipsoids}}},
-          {"clamp_counts", s.clamp_counts}};
+  json j = {{"method", s.method},
+            {"step_voxels", s.step_voxels},
+            {"seed", s.seed},
+            {"photons_per_pixel", s.photons_per_pixel},
+            {"k0", s.k0},
+            {"vignetting_fraction", s.vignetting_fraction},
+            {"dark_offset_fraction", s.dark_offset_fraction},
+            {"poisson_noise", s.poisson_noise},
+            {"bias", s.bias},
+            {"bias_gain_amplitude", s.bias_gain_amplitude},
+            {"bias_offset_fraction", s.bias_offset_fraction},
+            {"clutter", s.clutter},
+            {"clutter_objects", {{"boxes", boxes}, {"wires", wires}, {"ellipsoids", ellipsoids}}},
+            {"clamp_counts", s.clamp_counts}};
+  if (!s.gain_maps.empty()) {
+    json imagers = json::object();
+    for (const auto& [name, source] : s.gain_maps) imagers[name] = source.path;
+    j["gain_maps"] = {{"role", to_string(s.gain_maps_role)}, {"imagers", imagers}};
+  }
+  return j;
 }
 
 void require_distinct_model(const Scene& scene, const SimulationSettings& s) {
@@ -523,21 +710,23 @@ void simulate_view(const std::vector<double>& U_ct, const Imager& imager, const 
     }
   }
 
-  const double N0 = s.photons_per_pixel, k0 = s.k0;
-  const double r0_sq = (imager.center_w_mm - imager.source_w_mm).squaredNorm();
-  const double half_c = 0.5 * (cols - 1), half_r = 0.5 * (rows - 1);
-  const double rho_corner_sq =
-      half_c * imager.du_mm * half_c * imager.du_mm + half_r * imager.dv_mm * half_r * imager.dv_mm;
-  const double vignetting = rho_corner_sq > 0 ? s.vignetting_fraction / rho_corner_sq : 0.0;
-  auto x_of = [&](int c) { return half_c > 0 ? (c - half_c) / half_c : 0.0; };
-  auto y_of = [&](int r) { return half_r > 0 ? (r - half_r) / half_r : 0.0; };
-  // Ib(r) (eq. 3.7 times the vignetting) and b(r) (eq. 6.22): the true and the nominal (calibrated) gain.
-  auto gain = [&](int c, int r, const Vec3& p3) {
-    const double dist_sq = (p3 - imager.source_w_mm).squaredNorm();
-    const double dc = (c - half_c) * imager.du_mm, dr = (r - half_r) * imager.dv_mm;
-    return N0 * (r0_sq / dist_sq) * (1.0 - vignetting * (dc * dc + dr * dr));
-  };
-  auto offset = [&](int c) { return s.dark_offset_fraction * N0 * (1.0 + 0.5 * x_of(c)); };
+  // The gain: the imager's (step 2) and the calibration's (step 4). Without gain_maps both are the
+  // parametric model: the nominal gain equals the true one.
+  const ParametricGain parametric(imager, s);
+  const GainMaps* maps = nullptr;
+  if (const auto it = s.gain_maps.find(imager.name); it != s.gain_maps.end()) {
+    maps = it->second.maps.get();
+    if (!maps) fail("simulation.gain_maps.imagers." + imager.name, "the maps were not read");
+    if (maps->cols != cols || maps->rows != rows)
+      fail("simulation.gain_maps.imagers." + imager.name,
+           "the maps are " + std::to_string(maps->cols) + " x " + std::to_string(maps->rows) +
+               ", the imager " + std::to_string(cols) + " x " + std::to_string(rows) + " pixels");
+  }
+  const GainMaps* imager_maps = s.gain_maps_role == GainMapsRole::kImager ? maps : nullptr;
+  const double k0 = imager_maps ? imager_maps->k0 : s.k0;
+  const double k0_nominal = maps ? maps->k0 : s.k0;
+  auto x_of = [&](int c) { return cols > 1 ? (c - 0.5 * (cols - 1)) / (0.5 * (cols - 1)) : 0.0; };
+  auto y_of = [&](int r) { return rows > 1 ? (r - 0.5 * (rows - 1)) / (0.5 * (rows - 1)) : 0.0; };
 
   // Step 2: I = n + b, kept in out.U until step 4; the rows' sums of the expected intensity for B.
   std::vector<double> row_sums(static_cast<size_t>(rows), 0.0);
@@ -549,10 +738,12 @@ void simulate_view(const std::vector<double>& U_ct, const Imager& imager, const 
       const size_t p = static_cast<size_t>(r) * cols + c;
       const Vec3 p3 = imager.pixel_center_w(c, r);
       const double U_tot = U_ct[p] + (with_clutter ? out.clutter_U[p] : 0.0);
-      const double lambda = gain(c, r, p3) * std::exp(-k0 * U_tot);
+      // Eq. 6.22: the expected count lambda (its attenuated part), then the offset.
+      const double Ib = imager_maps ? imager_maps->Ib[p] : parametric.Ib_at(c, r, p3);
+      const double b = imager_maps ? imager_maps->btot[p] : parametric.btot(c);
+      const double lambda = gain_intensity(Ib, 0.0, k0, U_tot);
       double counts = lambda;
       if (s.poisson_noise) counts = lambda > 0 ? poisson(std::min(lambda, 1e18), rng) : 0.0;  // none expected
-      const double b = offset(c);
       out.U[p] = counts + b;
       if (need_mean) sum += lambda + b;
     }
@@ -579,12 +770,15 @@ void simulate_view(const std::vector<double>& U_ct, const Imager& imager, const 
         I = (1.0 + s.bias_gain_amplitude * w) * I + B_scale * (1.0 + beta);
       }
       if (want_intensity) out.intensity[p] = I;
-      double signal = I - offset(c);
+      // Eq. 6.35 with the calibration's gain, I' - b floored at eps.
+      const double Ib = maps ? maps->Ib[p] : parametric.Ib(c, r);
+      const double b = maps ? maps->btot[p] : parametric.btot(c);
+      double signal = I - b;
       if (!(signal >= s.clamp_counts)) {  // also NaN
         signal = s.clamp_counts;
         ++row_clamped;
       }
-      out.U[p] = std::log(gain(c, r, imager.pixel_center_w(c, r)) / signal) / k0;
+      out.U[p] = gain_line_integral(signal, Ib, 0.0, k0_nominal);
     }
     clamped += row_clamped;
   });

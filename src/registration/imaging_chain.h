@@ -24,6 +24,8 @@
 //          U_meas = -log(max(I' - b, eps) / Ib) / k0,   eps = clamp_counts.
 //      A pixel with I' - b < eps (photon starvation, or no photon at all) is clamped to eps and counted:
 //      never a logarithm of a value <= 0; U_meas <= log(Ib / eps) / k0.
+//   With simulation.gain_maps (measured maps of drrlab calib intensity, one imager each), step 4 uses
+//   the maps' Ib, btot and k0 (role "calibration"), and in role "imager" step 2 does too.
 // With poisson_noise, bias and clutter off the chain inverts exactly: U_meas = U_ct to rounding
 // (~1e-14) wherever lambda >= eps.
 //
@@ -33,7 +35,10 @@
 // std::poisson_distribution, whose set-up per mean costs several lgamma calls.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
+#include <filesystem>
+#include <map>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <string>
@@ -87,6 +92,59 @@ double chord_length_mm(const ClutterWire& wire, const Vec3& a_w, const Vec3& b_w
 std::vector<double> clutter_image(const Clutter& clutter, const Imager& imager);
 
 // ---------------------------------------------------------------------------------
+// The gain model (eq. 6.22), written once: the chain, calib/intensity.h and the maps use it
+// ---------------------------------------------------------------------------------
+
+// Eq. 6.22: the expected intensity of a pixel of gain Ib and offset btot behind a line integral U
+// (Ib, btot in intensity units: photon counts in the chain; U unitless; k0 unitless).
+inline double gain_intensity(double Ib, double btot, double k0, double U) {
+  return Ib * std::exp(-k0 * U) + btot;
+}
+// Eq. 6.35, its inverse: U = -log((I - btot) / Ib) / k0. Defined only for I - btot > 0 and Ib > 0: the
+// caller checks or clamps (never a logarithm of a value <= 0).
+inline double gain_line_integral(double I, double Ib, double btot, double k0) {
+  return std::log(Ib / (I - btot)) / k0;
+}
+
+// Eq. 6.22's per-pixel gain of one imager, cols x rows, row-major: Ib(r) = atot(r) f0(r) (eq. 6.21,
+// the intensity at U = 0 less the offset), btot(r) (the offset) and k0 (one for the image). Either
+// the chain's parametric model (parametric_gain_maps) or measured maps (drrlab calib intensity,
+// read_gain_maps).
+struct GainMaps {
+  int cols = 0, rows = 0;
+  std::vector<double> Ib, btot;  // intensity units, per pixel
+  std::vector<uint8_t> valid;    // per pixel, 1 where the calibration holds; empty: everywhere
+  double k0 = 1.0;
+  size_t pixels() const { return static_cast<size_t>(cols) * static_cast<size_t>(rows); }
+  bool is_valid(size_t p) const { return valid.empty() || valid[p] != 0; }
+  int64_t invalid_count() const;
+};
+
+// The files of a GainMaps (docs/calibration-intensity.md): a model JSON
+//   {"model": "gain-maps-1", "maps": "<EXR, relative to the JSON's folder>", "k0": k0,
+//    "pixels": [cols, rows], ...}
+// whose other fields (the calibration's summary) are not read, and the EXR with float32 channels
+// "Ib", "btot" and "valid" (1 or 0) in its one part. Throws drrlab::Error "<what>: <file>: <field>: ...".
+GainMaps read_gain_maps(const std::filesystem::path& model_json, const std::string& what);
+// Writes `maps_exr` (channels Ib, btot, valid, then `extra_channels`, part `part_name`) and then
+// `model_json` = `summary` with the four fields above set; both files or neither (atomic writes, the EXR
+// removed when the JSON fails). "maps" is the EXR's path relative to the JSON's folder.
+void write_gain_maps(const std::filesystem::path& model_json, const std::filesystem::path& maps_exr,
+                     const GainMaps& maps, nlohmann::json summary,
+                     const std::vector<std::pair<std::string, std::vector<double>>>& extra_channels = {},
+                     const std::string& part_name = "gain");
+
+// Which gain simulation.gain_maps replaces: kCalibration, step 4's nominal gain only (the imager
+// stays the parametric model, so the calibration's error reaches U_meas); kImager, the imager's
+// gain of step 2 too (the simulated imager is the calibrated one).
+enum class GainMapsRole { kCalibration, kImager };
+
+struct GainMapsSource {
+  std::string path;  // as resolved from the scene
+  std::shared_ptr<const GainMaps> maps;
+};
+
+// ---------------------------------------------------------------------------------
 // Settings: the scene's "simulation" section
 // ---------------------------------------------------------------------------------
 
@@ -115,7 +173,35 @@ struct SimulationSettings {
 
   // Step 4: the floor of I' - b (photon counts), > 0.
   double clamp_counts = 0.5;
+
+  // Steps 2 and 4 with measured maps instead of the parametric gain, per imager name
+  // (simulation.gain_maps: {"role": "calibration" | "imager", "imagers": {"<name>": "maps.json"}}).
+  std::map<std::string, GainMapsSource> gain_maps;
+  GainMapsRole gain_maps_role = GainMapsRole::kCalibration;
 };
+
+// The parametric gain of step 2 for one imager (the header comment):
+//   Ib(r) = N0 (|c - p0| / |p3 - p0|)^2 V(r),  V(r) = 1 - v (rho / rho_corner)^2,
+//   btot(r) = f_b N0 (1 + x / 2),  k0 = simulation.k0.
+class ParametricGain {
+ public:
+  ParametricGain(const Imager& imager, const SimulationSettings& s);
+  double Ib(int c, int r) const { return Ib_at(c, r, imager_.pixel_center_w(c, r)); }
+  double Ib_at(int c, int r, const Vec3& p3_w) const {
+    const double dist_sq = (p3_w - imager_.source_w_mm).squaredNorm();
+    const double dc = (c - half_c_) * imager_.du_mm, dr = (r - half_r_) * imager_.dv_mm;
+    return N0_ * (r0_sq_ / dist_sq) * (1.0 - vignetting_ * (dc * dc + dr * dr));
+  }
+  double btot(int c) const { return offset_ * (1.0 + 0.5 * (half_c_ > 0 ? (c - half_c_) / half_c_ : 0.0)); }
+
+ private:
+  Imager imager_;
+  double N0_, r0_sq_, half_c_, half_r_, vignetting_, offset_;
+};
+
+// The maps of the imager's gain in step 2: the parametric model, or simulation.gain_maps' maps for
+// this imager in the role kImager.
+GainMaps imager_gain_maps(const Imager& imager, const SimulationSettings& s);
 
 // From scene.json["simulation"] (absent: the defaults, a clean image), strictly: every field known
 // (docs/simulation.md), numbers finite and in range. Throws drrlab::Error

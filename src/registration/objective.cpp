@@ -208,6 +208,8 @@ MeasuredView bin_view(const MeasuredView& view, int b) {
   // (b nc - cols) / 2 pixels from the old centre (cols - 1) / 2 (0 when b divides cols).
   out.imager.center_w_mm = im.center_w_mm + (0.5 * (b * nc - im.cols) * im.du_mm) * im.u_w +
                            (0.5 * (b * nr - im.rows) * im.dv_mm) * im.v_w;
+  // A distorted imager keeps its model, seen through the b-fold pixels (Distortion::binned).
+  if (im.distortion) out.imager.distortion = im.distortion->binned(b);
   out.measured.assign(static_cast<size_t>(nc) * nr, 0.0);
   if (!view.mask.empty()) out.mask.assign(out.measured.size(), 1);
   const double inv = 1.0 / (static_cast<double>(b) * b);

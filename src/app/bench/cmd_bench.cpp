@@ -575,6 +575,7 @@ void add_bench_command(CLI::App& app, Common& common) {
   exact->callback([opt, &common] { run_bench_exact(*opt, common); });
   add_bench_smooth_command(bench, common);
   add_bench_metrics_command(bench, common);
+  add_bench_calib_command(bench, common);
 #ifdef DRRLAB_WITH_GL
   add_bench_gl_command(bench, common);
 #endif
