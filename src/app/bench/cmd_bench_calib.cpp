@@ -47,11 +47,11 @@ void run_calib_bench(const CalibBenchOptions& o) {
   std::printf("%9s %10s %10s %12s %12s %12s %12s %11s %10s %10s %8s\n", "noise mm", "rms mm", "predicted",
               "plate px med", "plate px max", "detector px", "NM plate px", "kappa rel", "centre px",
               "cv diff mm", "ms");
-  Series rec{"inside the plate, refined (LM, 11 parameters)", {}, {}, {}, true},
-      rec_nm{"inside the plate, seed (Nelder-Mead, DLT inside)", {}, {}, {}, true},
-      rec_det{"whole detector (extrapolated), refined", {}, {}, {}, true};
-  Series rms{"residual RMS", {}, {}, {}, true}, pred{"predicted sigma sqrt(2 (1 - 11/2n))", {}, {}, {}, true};
-  for (double sigma : {0.0, 0.01, 0.025, 0.05, 0.1, 0.2, 0.4}) {
+  Series rec{"plate, LM", {}, {}, {}, true}, rec_nm{"plate, seed NM", {}, {}, {}, true},
+      rec_det{"detector, LM", {}, {}, {}, true};
+  Series rms{"residual RMS", {}, {}, {}, true}, pred{"predicted", {}, {}, {}, true};
+  double noiseless = 0;
+  for (double sigma : {0.0, 0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.4}) {
     std::vector<double> r_rms, r_rec, r_det, r_nm, r_k, r_c, r_t;
     double cv = 0;
     int flagged = 0;
@@ -111,19 +111,22 @@ void run_calib_bench(const CalibBenchOptions& o) {
         .cell(flagged)
         .number(median(r_t));
     csv.end_row();
-    const double x = sigma > 0 ? sigma : 1e-3;  // the noiseless row at 0.001 mm on the log axis
-    rec.x.push_back(x), rec.y.push_back(rec_med), rec_nm.x.push_back(x), rec_nm.y.push_back(median(r_nm));
-    rec_det.x.push_back(x), rec_det.y.push_back(median(r_det));
-    if (sigma > 0)
-      rms.x.push_back(sigma), rms.y.push_back(rms_mm), pred.x.push_back(sigma), pred.y.push_back(predicted);
+    if (sigma == 0) {  // the noiseless row is in the table and the plot's title, not on the log axes
+      noiseless = rec_med;
+      continue;
+    }
+    rec.x.push_back(sigma), rec.y.push_back(rec_med), rec_nm.x.push_back(sigma),
+        rec_nm.y.push_back(median(r_nm));
+    rec_det.x.push_back(sigma), rec_det.y.push_back(median(r_det));
+    rms.x.push_back(sigma), rms.y.push_back(rms_mm), pred.x.push_back(sigma), pred.y.push_back(predicted);
   }
   const std::filesystem::path out(o.out);
   csv.write(out / "calib_distortion.csv");
-  write_plot_png(
-      out / "calib_distortion_recovery.png",
-      "2D<->2D calibration: model recovery over the detector (median of trials; noiseless at 0.001)",
-      "detection noise per axis at the plate (mm)", "max pixel error (px)", {rec, rec_nm, rec_det}, true,
-      true);
+  write_plot_png(out / "calib_distortion_recovery.png",
+                 "2D<->2D calibration: map recovery, median of trials (noiseless: " +
+                     bench::fmt("%.2g", noiseless) + " px)",
+                 "detection noise per axis at the plate (mm)", "max pixel error (px)", {rec, rec_nm, rec_det},
+                 true, true);
   write_plot_png(out / "calib_distortion_residuals.png",
                  "2D<->2D calibration: plate residual RMS against noise",
                  "detection noise per axis at the plate (mm)", "residual RMS (mm)", {rms, pred}, true, true);
