@@ -6,7 +6,8 @@
 set -euo pipefail
 packages=(build-essential cmake ninja-build pkg-config zlib1g-dev libpng-dev libtbb-dev libeigen3-dev libopenexr-dev
           libopencv-dev libgtest-dev nlohmann-json3-dev libcli11-dev clang-format
-          libosmesa6-dev libgl-dev libegl-dev libegl-mesa0 libceres-dev libnlopt-cxx-dev)
+          libosmesa6-dev libgl-dev libegl-dev libegl-mesa0 libceres-dev libnlopt-cxx-dev
+          libembree-dev)
 [[ "${1:-}" == "--bench" ]] && packages+=(plastimatch)
 missing=()
 for p in "${packages[@]}"; do

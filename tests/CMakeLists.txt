@@ -81,6 +81,9 @@ if(DRRLAB_WITH_GL)  # gl/ is not built without it (its CPU accumulator model inc
   drrlab_add_test(accumulator quick)
   drrlab_add_test(gl quick DATA GlRealCt.*)
 endif()
+if(DRRLAB_WITH_EMBREE)  # reference/mesh/ is not built without it
+  drrlab_add_test(mesh quick)
+endif()
 drrlab_add_test(metrics quick)
 drrlab_add_test(optimizer quick)
 drrlab_add_test(imaging_chain quick)
