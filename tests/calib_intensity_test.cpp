@@ -55,6 +55,17 @@ IntensityProblem problem_of(const Imager& im, const std::vector<std::vector<doub
   return pb;
 }
 
+// The slab target's scene made simulable: a small analytic phantom, exact DRRs, the analytic truth.
+json simulation_scene(const std::filesystem::path& scene) {
+  json s = json::parse(test::read_text(scene));
+  s["render"] = {{"method", "exact"}};
+  s["volume"] = {{"phantom", "shepp-logan-modified"},
+                 {"voxels", {16, 16, 16}},
+                 {"extent", {{-100, -100, -100}, {100, 100, 100}}}};
+  s["simulation"]["method"] = "analytic";
+  return s;
+}
+
 TEST(CalibIntensity, SlabGeometryIsTheRaysObliquity) {
   // q(r) = |p3 - p0| / l (eq. 6.23) against the rays themselves, also for an off-centre source.
   Imager im = imager(33, 21, 2.0);
@@ -321,12 +332,7 @@ TEST(CalibIntensityCli, RenderFitInvertAndSimulateEndToEnd) {
   // drrlab simulate with the fitted maps as the calibration (role "calibration"): the imager is the
   // parametric one, the maps equal it to ~1e-7, so U_meas is the clean image to ~1e-5. Role "imager" too.
   for (const char* role : {"calibration", "imager"}) {
-    json sim_scene = json::parse(test::read_text(scene));
-    sim_scene["render"] = {{"method", "exact"}};
-    sim_scene["volume"] = {{"phantom", "shepp-logan-modified"},
-                           {"voxels", {16, 16, 16}},
-                           {"extent", {{-100, -100, -100}, {100, 100, 100}}}};
-    sim_scene["simulation"]["method"] = "analytic";
+    json sim_scene = simulation_scene(scene);
     sim_scene["simulation"]["gain_maps"] = {{"role", role}, {"imagers", {{"ap", "cal.json"}}}};
     test::write_text(dir / "sim.json", sim_scene.dump());
     r = test::run_cli("simulate " + (dir / "sim.json").string() + " --out " + (dir / "sim.exr").string());
@@ -451,12 +457,7 @@ TEST(CalibIntensityCliBadInput, OneLineExitOneNoFile) {
   EXPECT_FALSE(fs::exists(dir / "t2" / "intensity_input.json"));
   // simulate: gain maps of the wrong size, or for an imager the scene lacks.
   {
-    json sim_scene = json::parse(test::read_text(scene));
-    sim_scene["render"] = {{"method", "exact"}};
-    sim_scene["volume"] = {{"phantom", "shepp-logan-modified"},
-                           {"voxels", {16, 16, 16}},
-                           {"extent", {{-100, -100, -100}, {100, 100, 100}}}};
-    sim_scene["simulation"]["method"] = "analytic";
+    json sim_scene = simulation_scene(scene);
     sim_scene["simulation"]["gain_maps"] = {{"imagers", {{"lat", "cal.json"}}}};
     test::write_text(dir / "sim.json", sim_scene.dump());
     r = test::run_cli("simulate " + (dir / "sim.json").string() + " --out " + (dir / "s.exr").string() +
