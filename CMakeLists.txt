@@ -9,7 +9,7 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 
 option(DRRLAB_WITH_GL "Build the OpenGL (OSMesa/EGL) cross-check renderer in gl/" ON)
-option(DRRLAB_WITH_EMBREE "Build Embree mesh phantoms" OFF)
+option(DRRLAB_WITH_EMBREE "Build Embree mesh phantoms" ON)
 option(DRRLAB_BUILD_TESTS "Build the GoogleTest suite" ON)
 set(DRRLAB_DATA_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../shared/data" CACHE PATH
     "Folder holding the real CT scans used by data tests and benchmarks")

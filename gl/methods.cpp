@@ -16,6 +16,9 @@ void add_all(RendererRegistry& r) {
   m.capabilities.input = MethodCapabilities::Input::kVoxels;
   m.capabilities.derivatives = true;
   m.capabilities.path_length = true;
+  m.no_meshes_reason =
+      "the GL accumulator slices voxel textures and does not rasterise meshes; render volume.meshes with "
+      "\"exact\", \"trilinear\", \"sampled\" or \"analytic\" (whose images it is checked against)";
   m.settings_field = "gl";
   m.check_settings = [](const nlohmann::json& j, const std::string& file) { gl::parse_gl_settings(j, file); };
   m.make = [](const Scene& scene, const SceneData& data) -> std::unique_ptr<Renderer> {

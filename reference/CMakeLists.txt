@@ -22,9 +22,10 @@ target_link_libraries(drrlab_reference PUBLIC drrlab::core Imath::Imath PRIVATE 
 # no fused multiply-add contraction (bit-identical pixels whichever path computes them).
 set_source_files_properties(exact_caster.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")
 # Mesh phantoms (issue 15): closed triangle meshes, their files and built-in shapes (mesh/mesh.h),
-# and their exact chords with Embree as the broad phase (mesh/chords.h). Only with Embree.
+# their exact chords with Embree as the broad phase (mesh/chords.h), and their compositing into
+# every reference method (mesh/composite.h). Only with Embree.
 if(DRRLAB_WITH_EMBREE)
-  target_sources(drrlab_reference PRIVATE mesh/mesh.cpp mesh/chords.cpp)
+  target_sources(drrlab_reference PRIVATE mesh/mesh.cpp mesh/chords.cpp mesh/composite.cpp)
   target_link_libraries(drrlab_reference PUBLIC embree)
   target_compile_definitions(drrlab_reference PUBLIC DRRLAB_WITH_EMBREE=1)
   # The exact hit test relies on every shared vertex mapping to the same bits in each triangle:

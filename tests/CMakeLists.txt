@@ -83,6 +83,8 @@ if(DRRLAB_WITH_GL)  # gl/ is not built without it (its CPU accumulator model inc
 endif()
 if(DRRLAB_WITH_EMBREE)  # reference/mesh/ is not built without it
   drrlab_add_test(mesh quick)
+  drrlab_add_test(mesh_composite quick DATA MeshRealCt.*)
+  add_dependencies(mesh_composite_test drrlab)  # MeshCli runs the CLI
 endif()
 drrlab_add_test(metrics quick)
 drrlab_add_test(optimizer quick)

@@ -451,7 +451,7 @@ TEST(SceneStrictness, MissingRequiredFields) {
     expect_scene_error(without(example(), pointer), {path + ": missing required field"});
   }
   // Neither form of a volume or an imager.
-  expect_scene_error(without(example(), "/volume/file"), {"volume", "exactly one"});
+  expect_scene_error(without(example(), "/volume/file"), {"volume", "\"file\", \"phantom\" or \"meshes\""});
   expect_scene_error(without(example(), "/imagers/0/detector"), {"imagers[0]", "exactly one"});
 }
 
@@ -628,8 +628,8 @@ TEST(SceneStrictness, OutputPathNotExr) {
 }
 
 TEST(SceneStrictness, BothFileAndPhantom) {
-  expect_scene_error(with(example(), "/volume/phantom", "shepp-logan"), {"volume", "exactly one"});
-  expect_scene_error(with(example(), "/volume", json::object()), {"volume", "exactly one"});
+  expect_scene_error(with(example(), "/volume/phantom", "shepp-logan"), {"volume", "at most one of"});
+  expect_scene_error(with(example(), "/volume", json::object()), {"volume", "\"meshes\""});
 }
 
 TEST(SceneStrictness, InvalidJsonTextNamesTheFile) {

@@ -222,7 +222,7 @@ MeshChords::MeshChords(TriangleMesh mesh, std::string name)
     fail(name_, "Embree: rtcNewDevice failed (error " + std::to_string(rtcGetDeviceError(nullptr)) + ")");
   embree_->scene = rtcNewScene(embree_->device);
   rtcSetSceneFlags(embree_->scene, RTC_SCENE_FLAG_ROBUST);
-  rtcSetSceneBuildQuality(embree_->scene, RTC_BUILD_QUALITY_HIGH);
+  rtcSetSceneBuildQuality(embree_->scene, RTC_BUILD_QUALITY_MEDIUM);
   RTCGeometry geometry = rtcNewGeometry(embree_->device, RTC_GEOMETRY_TYPE_TRIANGLE);
   // The broad phase must not miss: Embree's float ray is not the double ray, and a float ray
   // through a vertex or an edge can pass between the float triangles. Each triangle is given its

@@ -4,7 +4,7 @@
 //
 // For the segment p(t) = p0 + t (p1 - p0), t in [0, 1], the chord is
 //     chord = |p1 - p0| * integral_0^1 w(t) dt,
-// w(t) = 1 inside the mesh, 0 outside (seed eq. 3.1's line integral of a constant mu).
+// w(t) = 1 inside the mesh, 0 outside (seed eq. 3.4, the line integral, of a constant mu).
 //
 // Algorithm, per segment:
 //  1. Broad phase: Embree (float, RTC_SCENE_FLAG_ROBUST) traces the ray from slightly before p0

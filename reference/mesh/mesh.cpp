@@ -1,5 +1,7 @@
 #include "reference/mesh/mesh.h"
 
+#include <tbb/parallel_sort.h>
+
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cctype>
@@ -508,35 +510,50 @@ void validate_mesh(const TriangleMesh& mesh, const std::string& name) {
                      ", " + number_text(mesh.vertices_mm[i].y()) + ", " +
                      number_text(mesh.vertices_mm[i].z()) + ")");
   check_indices(mesh, name);
-  // Directed edges (i -> j) as 64-bit keys; each must appear once and its twin once.
-  std::unordered_map<uint64_t, int> directed;  // key -> triangle
+  // Directed edges (i -> j) as 64-bit keys, sorted (a hash map's nodes cost more than the check at
+  // 1e5 triangles); each must appear once and its twin once.
+  std::vector<std::pair<uint64_t, int>> directed;  // key, triangle
   directed.reserve(mesh.triangles.size() * 3);
   auto key = [](int i, int j) {
     return (static_cast<uint64_t>(static_cast<uint32_t>(i)) << 32) | static_cast<uint32_t>(j);
   };
   for (size_t f = 0; f < mesh.triangles.size(); ++f) {
     const auto& t = mesh.triangles[f];
-    const std::string tri = "triangle " + std::to_string(f) + " (" + std::to_string(t[0]) + ", " +
-                            std::to_string(t[1]) + ", " + std::to_string(t[2]) + ")";
-    if (t[0] == t[1] || t[1] == t[2] || t[2] == t[0]) fail(name, tri + " repeats a vertex (degenerate)");
+    auto tri = [&] {
+      return "triangle " + std::to_string(f) + " (" + std::to_string(t[0]) + ", " + std::to_string(t[1]) +
+             ", " + std::to_string(t[2]) + ")";
+    };
+    if (t[0] == t[1] || t[1] == t[2] || t[2] == t[0]) fail(name, tri() + " repeats a vertex (degenerate)");
     const Vec3 &a = mesh.vertices_mm[t[0]], &b = mesh.vertices_mm[t[1]], &c = mesh.vertices_mm[t[2]];
     const double longest2 = std::max({(b - a).squaredNorm(), (c - b).squaredNorm(), (a - c).squaredNorm()});
-    if (!((b - a).cross(c - a).norm() > 1e-14 * longest2)) fail(name, tri + " has zero area (degenerate)");
-    for (int e = 0; e < 3; ++e) {
-      const auto [it, inserted] = directed.try_emplace(key(t[e], t[(e + 1) % 3]), static_cast<int>(f));
-      if (!inserted)
-        fail(name, "not consistently oriented: the directed edge " + std::to_string(t[e]) + " -> " +
-                       std::to_string(t[(e + 1) % 3]) + " is used by triangles " +
-                       std::to_string(it->second) + " and " + std::to_string(f) +
-                       " (a flipped face, or an edge shared by more than two)");
+    if (!((b - a).cross(c - a).norm() > 1e-14 * longest2)) fail(name, tri() + " has zero area (degenerate)");
+    for (int e = 0; e < 3; ++e) directed.emplace_back(key(t[e], t[(e + 1) % 3]), static_cast<int>(f));
+  }
+  tbb::parallel_sort(directed.begin(), directed.end());
+  for (size_t n = 1; n < directed.size(); ++n)
+    if (directed[n].first == directed[n - 1].first) {
+      const uint64_t k = directed[n].first;
+      fail(name, "not consistently oriented: the directed edge " + std::to_string(k >> 32) + " -> " +
+                     std::to_string(k & 0xffffffffu) + " is used by triangles " +
+                     std::to_string(directed[n - 1].second) + " and " + std::to_string(directed[n].second) +
+                     " (a flipped face, or an edge shared by more than two)");
     }
-  }
-  for (const auto& [k, f] : directed) {
-    const int i = static_cast<int>(k >> 32), j = static_cast<int>(k & 0xffffffffu);
-    if (!directed.count(key(j, i)))
+  // Closed: the sorted twins (j -> i) are the same keys as the edges (a merge walk, not a search per edge).
+  std::vector<uint64_t> twins(directed.size());
+  for (size_t n = 0; n < directed.size(); ++n)
+    twins[n] = (directed[n].first >> 32) | (directed[n].first << 32);
+  tbb::parallel_sort(twins.begin(), twins.end());
+  for (size_t n = 0; n < directed.size(); ++n)
+    if (twins[n] != directed[n].first) {
+      // The smaller of the two keys is an edge without its twin: either an edge whose twin is missing,
+      // or a twin whose edge is missing.
+      const bool edge_missing_twin = directed[n].first < twins[n];
+      const uint64_t k = edge_missing_twin ? directed[n].first : (twins[n] >> 32) | (twins[n] << 32);
+      const int i = static_cast<int>(k >> 32), j = static_cast<int>(k & 0xffffffffu);
+      const auto it = std::lower_bound(directed.begin(), directed.end(), std::pair<uint64_t, int>{k, -1});
       fail(name, "not closed: the edge " + std::to_string(i) + " - " + std::to_string(j) + " of triangle " +
-                     std::to_string(f) + " has no neighbour across it");
-  }
+                     std::to_string(it->second) + " has no neighbour across it");
+    }
   const double volume = signed_volume_mm3(mesh);
   if (!(volume > 0))
     fail(name, "the signed volume is " + number_text(volume) +
@@ -650,6 +667,31 @@ TriangleMesh make_cup(double outer_radius_mm, double thickness_mm, double rim_he
     m.triangles.push_back({at(outer, rings, j), at(outer, rings, j + 1), at(inner, rings, j + 1)});
     m.triangles.push_back({at(outer, rings, j), at(inner, rings, j + 1), at(inner, rings, j)});
   }
+  return m;
+}
+
+TriangleMesh make_box(double size_x_mm, double size_y_mm, double size_z_mm) {
+  if (!(size_x_mm > 0) || !(size_y_mm > 0) || !(size_z_mm > 0)) fail("make_box", "needs sizes > 0");
+  TriangleMesh m;
+  const Vec3 h(0.5 * size_x_mm, 0.5 * size_y_mm, 0.5 * size_z_mm);
+  for (int n = 0; n < 8; ++n)
+    m.vertices_mm.emplace_back((n & 1) ? h.x() : -h.x(), (n & 2) ? h.y() : -h.y(), (n & 4) ? h.z() : -h.z());
+  // Each face: the four corners with bit `axis` equal to `side`, as a quad in bit order, split in two
+  // and wound so that the normal points along +-axis.
+  for (int axis = 0; axis < 3; ++axis)
+    for (int side = 0; side < 2; ++side) {
+      const int a1 = (axis + 1) % 3, a2 = (axis + 2) % 3;
+      auto corner = [&](int i, int j) { return (side << axis) | (i << a1) | (j << a2); };
+      const int q[4] = {corner(0, 0), corner(1, 0), corner(1, 1), corner(0, 1)};
+      // (e_a1 x e_a2) = e_axis: counter-clockwise around +axis; reverse for the -axis face.
+      if (side == 1) {
+        m.triangles.push_back({q[0], q[1], q[2]});
+        m.triangles.push_back({q[0], q[2], q[3]});
+      } else {
+        m.triangles.push_back({q[0], q[2], q[1]});
+        m.triangles.push_back({q[0], q[3], q[2]});
+      }
+    }
   return m;
 }
 

@@ -52,6 +52,7 @@
 //     extended by a cylindrical wall for 0 <= z <= rim_height (rim_height = 0: no wall), and closed
 //     by the flat rim annulus r <= rho <= R at z = rim_height. Volume of the smooth solid:
 //         (2/3) pi (R^3 - r^3) + pi (R^2 - r^2) rim_height.
+//   - make_box(sx, sy, sz): the box [-sx/2, sx/2] x [-sy/2, sy/2] x [-sz/2, sz/2], 12 triangles.
 // Polygon vertices on the curved surfaces lie exactly on the smooth surface (inscribed), so the
 // tessellated volume approaches the smooth one from below with error O(1/n^2).
 #pragma once
@@ -104,5 +105,6 @@ TriangleMesh make_ellipsoid(double a_mm, double b_mm, double c_mm, int n_azimuth
 TriangleMesh make_cylinder(double radius_mm, double height_mm, int n_azimuth, int n_height);
 TriangleMesh make_cup(double outer_radius_mm, double thickness_mm, double rim_height_mm, int n_azimuth,
                       int n_polar);
+TriangleMesh make_box(double size_x_mm, double size_y_mm, double size_z_mm);
 
 }  // namespace drrlab

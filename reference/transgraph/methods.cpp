@@ -14,6 +14,9 @@ void add_all(RendererRegistry& r) {
   m.capabilities.derivatives = true;
   m.capabilities.float32 = true;
   m.capabilities.needs_file_field = "transgraph";
+  m.no_meshes_reason =
+      "a Transgraph holds the line integrals of the CT it was built from, and a mesh is not in it; render "
+      "volume.meshes with \"exact\", \"trilinear\", \"sampled\" or \"analytic\"";
   m.make = [](const Scene& s, const SceneData& d) { return make_transgraph_renderer(s, *d.mu); };
   r.add(std::move(m));
 }

@@ -23,6 +23,7 @@ add_executable(drrlab
   bench/cmd_bench_metrics.cpp
   bench/cmd_bench_calib.cpp
   $<$<BOOL:${DRRLAB_WITH_GL}>:bench/cmd_bench_gl.cpp>
+  $<$<BOOL:${DRRLAB_WITH_EMBREE}>:bench/cmd_bench_mesh.cpp>
   bench/cmd_bench_transgraph.cpp
   bench/plastimatch.cpp
   bench/plot.cpp

@@ -40,6 +40,10 @@ void add_transgraph_command(CLI::App& app, Common& common) {
     if (!args->shard.empty()) shard = parse_transgraph_shard(args->shard, "--shard");
     check_output_folder(args->out);  // before a build that may take hours
     const Scene scene = read_scene_file(args->scene);
+    if (!scene.volume.meshes.empty())
+      fail(args->scene,
+           "volume.meshes: a Transgraph tabulates the CT's line integrals only, and meshes are not in it; "
+           "build from a scene without meshes");
     const TransgraphSettings st = parse_transgraph_settings(scene);
     const SceneData data = load_scene_data(scene);
     if (!data.mu)

@@ -21,18 +21,17 @@ void add_compare_command(CLI::App& app, Common& common);
 void add_bench_command(CLI::App& app, Common& common);
 void add_golden_command(CLI::App& app, Common& common);
 void add_transgraph_command(CLI::App& app, Common& common);
-void add_register_command(CLI::App& app, Common& common);        // drrlab register
-void add_simulate_command(CLI::App& app, Common& common);        // drrlab simulate
-void add_similarity_command(CLI::App& app, Common& common);      // drrlab similarity
-void add_study_command(CLI::App& app, Common& common);           // drrlab study
-void add_calib_command(CLI::App& app, Common& common);           // drrlab calib (calib_commands.h)
-void add_bench_smooth_command(CLI::App* bench, Common& common);  // drrlab bench smooth
-void add_bench_gl_command(CLI::App* bench, Common& common);
-void add_bench_metrics_command(
-    CLI::App* bench, Common& common);  // drrlab bench metrics          // drrlab bench gl, gl-derivatives
-void add_bench_transgraph_command(CLI::App* bench, Common& common);
-void add_bench_calib_command(CLI::App* bench,
-                             Common& common);  // drrlab bench calib-distortion  // drrlab bench transgraph
+void add_register_command(CLI::App& app, Common& common);            // drrlab register
+void add_simulate_command(CLI::App& app, Common& common);            // drrlab simulate
+void add_similarity_command(CLI::App& app, Common& common);          // drrlab similarity
+void add_study_command(CLI::App& app, Common& common);               // drrlab study
+void add_calib_command(CLI::App& app, Common& common);               // drrlab calib (calib_commands.h)
+void add_bench_smooth_command(CLI::App* bench, Common& common);      // drrlab bench smooth
+void add_bench_gl_command(CLI::App* bench, Common& common);          // drrlab bench gl, gl-derivatives
+void add_bench_metrics_command(CLI::App* bench, Common& common);     // drrlab bench metrics
+void add_bench_transgraph_command(CLI::App* bench, Common& common);  // drrlab bench transgraph
+void add_bench_calib_command(CLI::App* bench, Common& common);       // drrlab bench calib-distortion
+void add_bench_mesh_command(CLI::App* bench, Common& common);        // drrlab bench mesh (DRRLAB_WITH_EMBREE)
 
 // Applies --threads and --quiet for the duration of a command.
 std::unique_ptr<tbb::global_control> apply_common(const Common& common);

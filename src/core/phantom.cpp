@@ -284,25 +284,32 @@ double EllipsoidPhantom::line_integral_derivative(const Eigen::Vector3d& a_ct, c
   return grad_a.dot(da_ct) + grad_b.dot(db_ct);
 }
 
-double EllipsoidPhantom::path_length(const Eigen::Vector3d& a_ct, const Eigen::Vector3d& b_ct) const {
+std::vector<std::pair<double, double>> EllipsoidPhantom::support_intervals(
+    const Eigen::Vector3d& a_ct, const Eigen::Vector3d& b_ct) const {
   std::vector<Chord> list;
   chords(a_ct, b_ct, list);
-  if (list.empty()) return 0.0;
+  std::vector<std::pair<double, double>> out;
+  if (list.empty()) return out;
   // Union of the intervals: sort by start, merge overlapping ones.
   std::sort(list.begin(), list.end(), [](const Chord& l, const Chord& r) { return l.t0 < r.t0; });
-  double total = 0.0;
   double lo = list.front().t0, hi = list.front().t1;
   for (size_t n = 1; n < list.size(); ++n) {
     if (list[n].t0 <= hi) {
       hi = std::max(hi, list[n].t1);
     } else {
-      total += hi - lo;
+      out.emplace_back(lo, hi);
       lo = list[n].t0;
       hi = list[n].t1;
     }
   }
-  total += hi - lo;
-  return segment_length(b_ct - a_ct) * total;
+  out.emplace_back(lo, hi);
+  return out;
+}
+
+double EllipsoidPhantom::path_length(const Eigen::Vector3d& a_ct, const Eigen::Vector3d& b_ct) const {
+  double total = 0.0;
+  for (const auto& [lo, hi] : support_intervals(a_ct, b_ct)) total += hi - lo;
+  return total == 0.0 ? 0.0 : segment_length(b_ct - a_ct) * total;
 }
 
 double EllipsoidPhantom::density_at(const Eigen::Vector3d& p_ct) const {

@@ -86,6 +86,10 @@ class EllipsoidPhantom {
   // da_ct = da/dlambda and db_ct = db/dlambda (CT mm per unit parameter).
   double line_integral_derivative(const Eigen::Vector3d& a_ct, const Eigen::Vector3d& b_ct,
                                   const Eigen::Vector3d& da_ct, const Eigen::Vector3d& db_ct) const;
+  // The segment parameters t in [0, 1] (a + t (b - a)) inside the union of the ellipsoids: sorted,
+  // disjoint intervals (t0, t1) (path_length is |b - a| times their total).
+  std::vector<std::pair<double, double>> support_intervals(const Eigen::Vector3d& a_ct,
+                                                           const Eigen::Vector3d& b_ct) const;
   // Length (mm) of the segment a -> b inside the union of the ellipsoids.
   double path_length(const Eigen::Vector3d& a_ct, const Eigen::Vector3d& b_ct) const;
   // mu at a point (boundary counts as inside).

@@ -33,6 +33,9 @@ struct RenderStats {
   // Pixels whose fixed-point accumulator reached its ceiling, so that their value may be clipped
   // (the GL method's 8-bit accumulators; 0 elsewhere). Reported, never silent.
   std::atomic<int64_t> saturated_pixels{0};
+  // Rays whose hit sequence with a mesh was odd or inconsistent (reference/mesh/chords.h), summed over
+  // the meshes; the renderer warns, naming the mesh. 0 without meshes.
+  std::atomic<int64_t> flagged_mesh_rays{0};
 };
 
 class Renderer {

@@ -38,6 +38,7 @@ struct MethodCapabilities {
   bool path_length = true;       // channel L (and so attenuation.mu_air_per_mm); a file-based method may
                                  // still refuse it for a file built without it (the Transgraph)
   bool float32 = false;          // render.precision "float32"
+  bool meshes = false;           // composites volume.meshes (reference/mesh/composite.h)
   // The render field naming a precomputed file the method reads ("transgraph": render.transgraph);
   // empty when it needs none.
   std::string needs_file_field;
@@ -49,6 +50,8 @@ struct RenderMethod {
   MethodCapabilities capabilities;
   // Why render.derivatives is refused (when !capabilities.derivatives), said to the user.
   std::string no_derivatives_reason;
+  // Why volume.meshes is refused (when !capabilities.meshes), said to the user.
+  std::string no_meshes_reason;
   std::function<std::unique_ptr<Renderer>(const Scene&, const SceneData&)> make;
   // The method's own settings object under render (render.<settings_field>, e.g. render.gl), checked
   // strictly by check_settings(value, file) when the scene is parsed and kept in

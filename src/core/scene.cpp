@@ -22,12 +22,105 @@ std::filesystem::path resolve_scene_path(const std::filesystem::path& scene_file
 
 namespace {
 
+// volume.meshes[i].shape (MeshShapeSpec in scene.h).
+MeshShapeSpec parse_mesh_shape(const json& j, const std::string& path, const std::string& file) {
+  Fields f(j, path, file);
+  MeshShapeSpec s;
+  s.type = string(f.required("type"), file, path + ".type");
+  auto positive = [&](const char* field) {
+    const double v = number(f.required(field), file, path + "." + field);
+    if (!(v > 0)) f.error_at(field, "must be > 0 (mm)");
+    return v;
+  };
+  auto positive3 = [&](const char* field) {
+    const Vec3 v = vec3(f.required(field), file, path + "." + field);
+    if (!(v.minCoeff() > 0)) f.error_at(field, "must be > 0 (mm) along every axis");
+    return v;
+  };
+  auto count = [&](const char* field, int& n, int lo) {
+    if (const json* v = f.optional(field))
+      n = static_cast<int>(integer(*v, file, path + "." + field, lo, 1 << 16));
+  };
+  int64_t triangles = 12;
+  if (s.type == "sphere" || s.type == "ellipsoid" || s.type == "cup") {
+    if (s.type == "sphere") s.radius_mm = positive("radius_mm");
+    if (s.type == "ellipsoid") s.semi_axes_mm = positive3("semi_axes_mm");
+    if (s.type == "cup") {
+      s.radius_mm = positive("outer_radius_mm");
+      s.thickness_mm = positive("thickness_mm");
+      if (!(s.thickness_mm < s.radius_mm)) f.error_at("thickness_mm", "must be < outer_radius_mm");
+      if (const json* v = f.optional("rim_height_mm")) {
+        s.rim_height_mm = number(*v, file, path + ".rim_height_mm");
+        if (!(s.rim_height_mm >= 0)) f.error_at("rim_height_mm", "must be >= 0 (mm)");
+      }
+    }
+    count("n_azimuth", s.n_azimuth, 3);
+    count("n_polar", s.n_polar, s.type == "cup" ? 1 : 2);
+    // sphere, ellipsoid: 2 n_azimuth (n_polar - 1); cup: two surfaces, the wall and the rim, fewer than
+    // 4 n_azimuth (n_polar + 2)
+    triangles = s.type == "cup" ? int64_t{4} * s.n_azimuth * (s.n_polar + 2)
+                                : int64_t{2} * s.n_azimuth * (s.n_polar - 1);
+  } else if (s.type == "cylinder") {
+    s.radius_mm = positive("radius_mm");
+    s.height_mm = positive("height_mm");
+    count("n_azimuth", s.n_azimuth, 3);
+    count("n_height", s.n_height, 1);
+    triangles = int64_t{2} * s.n_azimuth * (s.n_height + 1);
+  } else if (s.type == "box") {
+    s.size_mm = positive3("size_mm");
+  } else {
+    f.error_at("type", "unknown shape \"" + s.type + "\" (known: sphere, ellipsoid, cylinder, cup, box)");
+  }
+  if (triangles > kMaxMeshTriangles)
+    f.error("the tessellation has about " + std::to_string(triangles) + " triangles, more than " +
+            std::to_string(kMaxMeshTriangles));
+  f.finish();
+  return s;
+}
+
+void parse_meshes(const json& list, Scene& scene, const std::string& file) {
+  if (!list.is_array() || list.empty()) fail(file, "volume.meshes: must be a non-empty array");
+  for (size_t n = 0; n < list.size(); ++n) {
+    const std::string path = "volume.meshes[" + std::to_string(n) + "]";
+    Fields f(list[n], path, file);
+    MeshSpec m;
+    const bool has_file = f.has("file"), has_shape = f.has("shape");
+    if (has_file == has_shape) f.error("give exactly one of \"file\" and \"shape\"");
+    if (has_file) {
+      m.file = resolve_scene_path(scene.file, string(f.required("file"), file, path + ".file"));
+      m.name = m.file.string();
+    } else {
+      m.shape = parse_mesh_shape(f.required("shape"), path + ".shape", file);
+      m.name = path + ".shape (" + m.shape->type + ")";
+    }
+    m.mu_per_mm = number(f.required("mu_per_mm"), file, path + ".mu_per_mm");
+    if (!(m.mu_per_mm >= 0)) f.error_at("mu_per_mm", "must be >= 0 (1/mm)");
+    if (const json* t = f.optional("T_ct_mesh")) {
+      const auto v = numbers(*t, file, path + ".T_ct_mesh", 16);
+      for (int k = 0; k < 16; ++k) m.T_ct_mesh(k / 4, k % 4) = v[k];
+      if (m.T_ct_mesh.row(3) != Eigen::RowVector4d(0, 0, 0, 1))
+        f.error_at("T_ct_mesh", "the last row must be 0 0 0 1 (an affine map, row-major)");
+      const double det = m.T_ct_mesh.topLeftCorner<3, 3>().determinant();
+      if (!(std::abs(det) > 1e-12))
+        f.error_at("T_ct_mesh", "is not invertible (determinant " + number_text(det, 3) + ")");
+    }
+    f.finish();
+    scene.volume.meshes.push_back(std::move(m));
+  }
+}
+
 void parse_volume(const json& j, Scene& scene, const std::string& file) {
   Fields f(j, "volume", file);
   VolumeSpec& vs = scene.volume;
   const bool has_file = f.has("file"), has_phantom = f.has("phantom");
-  if (has_file == has_phantom) f.error("give exactly one of \"file\" and \"phantom\"");
-  if (has_file) {
+  if (const json* m = f.optional("meshes")) parse_meshes(*m, scene, file);
+  if (has_file && has_phantom) f.error("give at most one of \"file\" and \"phantom\"");
+  if (!has_file && !has_phantom && vs.meshes.empty())
+    f.error("give \"file\", \"phantom\" or \"meshes\" (or meshes beside one of the first two)");
+  if (!has_file && !has_phantom) {
+    if (f.has("voxels") || f.has("extent"))
+      f.error("\"voxels\" and \"extent\" voxelise a phantom; there is none");
+  } else if (has_file) {
     vs.file = resolve_scene_path(scene.file, string(f.required("file"), file, "volume.file"));
   } else {
     vs.is_phantom = true;
@@ -331,8 +424,14 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
       if (!t->is_object()) f.error_at(section, "must be an object");
   f.finish();
   using Input = MethodCapabilities::Input;
-  const Input input = RendererRegistry::global().find(scene.render.method)->capabilities.input;
-  if (input == Input::kAnalyticPhantom && (!scene.volume.is_phantom || scene.volume.voxelize))
+  const RenderMethod* method = RendererRegistry::global().find(scene.render.method);
+  if (!scene.volume.meshes.empty() && !method->capabilities.meshes)
+    fail(file, "volume.meshes: method \"" + method->name +
+                   "\" does not composite meshes: " + method->no_meshes_reason);
+  const Input input = method->capabilities.input;
+  if (!scene.volume.has_base()) {
+    // Meshes alone: every method that composites meshes renders them.
+  } else if (input == Input::kAnalyticPhantom && (!scene.volume.is_phantom || scene.volume.voxelize))
     fail(file, "render.method: \"" + scene.render.method +
                    "\" needs an analytic phantom volume (without \"voxels\")");
   if (input == Input::kVoxels && scene.volume.is_phantom && !scene.volume.voxelize)

@@ -11,6 +11,7 @@
 //   render.fluence              {"f0": 1.0, "r0_mm": 1000.0} for eq. 3.7
 //   output.preview              {"path": "a.png", "channel": "U", "window": [lo, hi]}
 //   attenuation.mu_air_per_mm   attenuation of air outside the volume (default 0, >= 0)
+//   volume.meshes[].shape       the built-in shapes of MeshShapeSpec (sphere, ellipsoid, cylinder, cup, box)
 //   imagers[].distortion        the imager's distortion (core/imaging_model.h, seed eq. 6.1-6.5):
 //                               {"kappa", "center_px", "H"} inline, or the path of the MODEL.json that
 //                               `drrlab calib distortion` writes
@@ -35,8 +36,36 @@ struct EllipsoidSpec {
   double density_per_mm = 0.0;
 };
 
+// The most triangles a built-in shape may have (a larger request is an error, not an allocation).
+inline constexpr int64_t kMaxMeshTriangles = int64_t{1} << 25;
+
+// A built-in mesh shape (volume.meshes[i].shape; reference/mesh/mesh.h tessellates it). Fields by type:
+//   sphere:    radius_mm, n_azimuth (64), n_polar (32)
+//   ellipsoid: semi_axes_mm [a, b, c], n_azimuth (64), n_polar (32)
+//   cylinder:  radius_mm, height_mm, n_azimuth (64), n_height (1)
+//   cup:       outer_radius_mm, thickness_mm, rim_height_mm (0), n_azimuth (64), n_polar (32): the
+//              seed's acetabular cup (chapter 8.2), a hemispherical shell, dome towards -z
+//   box:       size_mm [x, y, z]
+// centred at the mesh frame's origin, axis along z (defaults in brackets).
+struct MeshShapeSpec {
+  std::string type;
+  double radius_mm = 0.0, height_mm = 0.0, thickness_mm = 0.0, rim_height_mm = 0.0;
+  Vec3 semi_axes_mm = Vec3::Zero(), size_mm = Vec3::Zero();
+  int n_azimuth = 64, n_polar = 32, n_height = 1;
+};
+
+// One entry of volume.meshes (scene-v1 "Mesh phantoms and implants"): a closed triangle mesh of constant
+// attenuation, from a file (OBJ, PLY, STL) or a built-in shape, placed in the CT frame by T_ct_mesh.
+struct MeshSpec {
+  std::filesystem::path file;  // resolved against the scene folder; empty for a shape
+  std::optional<MeshShapeSpec> shape;
+  double mu_per_mm = 0.0;
+  Mat4 T_ct_mesh = Mat4::Identity();  // mesh-frame mm -> CT mm (affine, invertible)
+  std::string name;                   // the file, or "volume.meshes[i].shape" (messages, warnings)
+};
+
 struct VolumeSpec {
-  // Exactly one of file / phantom.
+  // At most one of file / phantom; none when the volume is meshes only.
   std::filesystem::path file;  // resolved against the scene folder
   bool is_phantom = false;
   std::string phantom_name;  // "shepp-logan", "shepp-logan-modified" or "ellipsoids"
@@ -48,6 +77,9 @@ struct VolumeSpec {
   std::array<int64_t, 3> voxels{0, 0, 0};
   Vec3 extent_lo_mm = Vec3::Zero(), extent_hi_mm = Vec3::Zero();
   int supersampling = 4;
+  std::vector<MeshSpec> meshes;  // volume.meshes, composited with the file or phantom (or alone)
+  // Whether a voxel file or a phantom is given (false: the meshes alone are the volume).
+  bool has_base() const { return is_phantom || !file.empty(); }
 };
 
 struct RenderSpec {

@@ -20,6 +20,7 @@ EllipsoidPhantom make_phantom(const VolumeSpec& spec) {
 SceneData load_scene_data(const Scene& scene) {
   SceneData data;
   const VolumeSpec& vs = scene.volume;
+  if (!vs.has_base()) return data;  // meshes alone: the method's factory loads them
   if (!vs.is_phantom) {
     data.mu = read_volume(vs.file);
     apply_attenuation(*data.mu, scene.attenuation, scene.mu_water_per_mm);
@@ -57,8 +58,13 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
     fail(scene.file.string(),
          std::string(scene.render.wants("L") ? "render.channels \"L\"" : "attenuation.mu_air_per_mm") +
              ": method \"" + method->name + "\" gives no path length");
+  if (!scene.volume.meshes.empty() && !method->capabilities.meshes)
+    fail(scene.file.string(), "volume.meshes: method \"" + method->name +
+                                  "\" does not composite meshes: " + method->no_meshes_reason);
   using Input = MethodCapabilities::Input;
-  if (method->capabilities.input == Input::kVoxels)
+  if (!scene.volume.has_base()) {
+    // Meshes alone.
+  } else if (method->capabilities.input == Input::kVoxels)
     DRRLAB_CHECK(data.mu.has_value(), "method " + method->name + " without a voxel volume");
   else
     DRRLAB_CHECK(data.phantom.has_value(), "method " + method->name + " without a phantom");

@@ -434,9 +434,11 @@ SimulationSettings parse_simulation_settings(const Scene& scene) {
   // The method must be able to render what the scene images.
   using Input = MethodCapabilities::Input;
   const Input input = RendererRegistry::global().find(s.method)->capabilities.input;
-  if (input == Input::kAnalyticPhantom && !scene.volume.is_phantom)
+  if (!scene.volume.has_base()) {
+    // Meshes alone: every method that composites meshes renders them (make_renderer refuses the others).
+  } else if (input == Input::kAnalyticPhantom && !scene.volume.is_phantom)
     fail(file, "simulation.method: \"" + s.method + "\" needs an analytic phantom volume (volume.phantom)");
-  if (input == Input::kVoxels && scene.volume.is_phantom && !scene.volume.voxelize)
+  else if (input == Input::kVoxels && scene.volume.is_phantom && !scene.volume.voxelize)
     fail(file, "simulation.method: \"" + s.method +
                    "\" needs a voxel volume: give volume.voxels and volume.extent, or use \"analytic\"");
   return s;
@@ -811,14 +813,14 @@ SimulationRenderer::SimulationRenderer(const Scene& scene, const SimulationSetti
   if (!method)
     fail(sc.file.string(), "simulation.method: \"" + s.method + "\" is not available in this build");
   const SceneData* use = &data;
-  if (method->capabilities.input == Input::kAnalyticPhantom && !data.phantom) {
+  if (method->capabilities.input == Input::kAnalyticPhantom && !data.phantom && sc.volume.has_base()) {
     if (!sc.volume.is_phantom)
       fail(sc.file.string(), "simulation.method: \"" + s.method + "\" needs an analytic phantom volume");
     own_ = std::make_unique<SceneData>();
     own_->phantom = make_phantom(sc.volume);
     use = own_.get();
   }
-  if (method->capabilities.input == Input::kVoxels && !data.mu)
+  if (method->capabilities.input == Input::kVoxels && !data.mu && sc.volume.has_base())
     fail(sc.file.string(),
          "simulation.method: \"" + s.method +
              "\" needs a voxel volume: give volume.voxels and volume.extent, or use \"analytic\"");

@@ -576,6 +576,9 @@ void add_bench_command(CLI::App& app, Common& common) {
   add_bench_smooth_command(bench, common);
   add_bench_metrics_command(bench, common);
   add_bench_calib_command(bench, common);
+#if DRRLAB_WITH_EMBREE
+  add_bench_mesh_command(bench, common);
+#endif
 #ifdef DRRLAB_WITH_GL
   add_bench_gl_command(bench, common);
 #endif
