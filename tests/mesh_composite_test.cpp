@@ -15,8 +15,6 @@
 // face, through its edges and vertices, and inside its plane), nested meshes, a source inside a
 // mesh, rays along the silhouette (left out of the derivative checks, where the chord is not
 // differentiable).
-#include "reference/mesh/composite.h"
-
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
 
@@ -29,6 +27,7 @@
 #include "pipeline/pipeline.h"
 #include "reference/analytic.h"
 #include "reference/exact_caster.h"
+#include "reference/mesh/composite.h"
 #include "reference/trilinear.h"
 #include "test_util.h"
 
@@ -94,7 +93,8 @@ TEST(MeshComposite, MeshesAloneAreMuTimesTheChord) {
 TEST(MeshComposite, CompositeIsExactlyBasePlusMeshes) {
   const Volume mu = test_volume();
   // A cup inside the CT box, tilted.
-  const SceneMesh cup = shape_mesh(make_cup(20, 4, 3, 64, 24), 0.12, rotation_euler_deg(30, -20, 10), Vec3(5, -3, 2));
+  const SceneMesh cup =
+      shape_mesh(make_cup(20, 4, 3, 64, 24), 0.12, rotation_euler_deg(30, -20, 10), Vec3(5, -3, 2));
   const Imager im = ap_imager(48, 40, 2.0);
   const Pose pose = test::euler_pose({2, -1, 3, 1.5, 0.5, -2});
   struct Case {
@@ -104,9 +104,10 @@ TEST(MeshComposite, CompositeIsExactlyBasePlusMeshes) {
     bool derivatives;
   };
   std::vector<Case> cases;
-  cases.push_back({"exact", std::make_unique<ExactCaster>(mu), std::make_unique<ExactCaster>(mu), -0.5, 0.5, false});
-  cases.push_back({"trilinear", std::make_unique<TrilinearIntegrator>(mu), std::make_unique<TrilinearIntegrator>(mu),
-                   -1.0, 1.0, true});
+  cases.push_back(
+      {"exact", std::make_unique<ExactCaster>(mu), std::make_unique<ExactCaster>(mu), -0.5, 0.5, false});
+  cases.push_back({"trilinear", std::make_unique<TrilinearIntegrator>(mu),
+                   std::make_unique<TrilinearIntegrator>(mu), -1.0, 1.0, true});
   for (Case& c : cases) {
     SCOPED_TRACE(c.method);
     const MeshCompositor comp(c.method, std::move(c.base), one(cup), voxel_box_support(mu, c.lo, c.hi));
@@ -138,15 +139,20 @@ TEST(MeshComposite, LIsTheUnionOfTheSupportAndTheMeshes) {
   std::vector<SceneMesh> meshes;
   meshes.push_back(shape_mesh(make_box(20, 100, 20), 0.1, Mat3::Identity(), Vec3(0, 30, 0)));
   meshes.push_back(shape_mesh(make_box(10, 40, 10), 0.2, Mat3::Identity(), Vec3(0, 50, 0)));
-  const MeshCompositor comp("exact", std::make_unique<ExactCaster>(mu), meshes, voxel_box_support(mu, -0.5, 0.5));
+  const MeshCompositor comp("exact", std::make_unique<ExactCaster>(mu), meshes,
+                            voxel_box_support(mu, -0.5, 0.5));
   const MeshCompositor alone("exact", nullptr, meshes, nullptr);
-  const Imager im = ap_imager(9, 9, 1.0, 1000, 1100);  // pixels at y = 100 (beyond the box), 0.91 mm apart at y = 0
+  const Imager im =
+      ap_imager(9, 9, 1.0, 1000, 1100);  // pixels at y = 100 (beyond the box), 0.91 mm apart at y = 0
   const Pose id = test::euler_pose({0, 0, 0, 0, 0, 0});
-  const Image both = comp.render(im, id, request(true, false)), m = alone.render(im, id, request(true, false));
+  const Image both = comp.render(im, id, request(true, false)),
+              m = alone.render(im, id, request(true, false));
   const ExactCaster ct(mu);
   const Image base = ct.render(im, id, request(true, false));
   for (size_t n = 0; n < both.channel("L").size(); ++n) {
-    const double ray_len_per_y = (im.pixel_center_w(static_cast<int>(n % 9), static_cast<int>(n / 9)) - im.source_w_mm).norm() / 1100.0;
+    const double ray_len_per_y =
+        (im.pixel_center_w(static_cast<int>(n % 9), static_cast<int>(n / 9)) - im.source_w_mm).norm() /
+        1100.0;
     EXPECT_NEAR(base.channel("L")[n], 96.0 * ray_len_per_y, 1e-9);
     EXPECT_NEAR(both.channel("L")[n], 128.0 * ray_len_per_y, 1e-9);
     EXPECT_NEAR(m.channel("L")[n], 100.0 * ray_len_per_y, 1e-9);  // nested: the outer box once
@@ -190,7 +196,8 @@ TEST(MeshCompositeStiff, CoincidentFacesOfTwoMeshes) {
   // Inside the shared plane x = 0, across y: each of A and B is grazed along its face; the
   // perturbation gives each 0 or the full 8 mm, never anything between, and no flags.
   for (double z : {0.0, 1.0, -3.5}) {
-    trace_meshes(meshes, Vec3(0, -30, z), Vec3(0, 30, z), nullptr, nullptr, 0, true, nullptr, scratch, r, &flagged);
+    trace_meshes(meshes, Vec3(0, -30, z), Vec3(0, 30, z), nullptr, nullptr, 0, true, nullptr, scratch, r,
+                 &flagged);
     bool allowed = false;
     for (double u : {0.0, 0.8, 2.4, 3.2}) allowed |= std::abs(r.U - u) < 1e-12;
     EXPECT_TRUE(allowed) << "z " << z << " U " << r.U;
@@ -216,8 +223,8 @@ TEST(MeshCompositeStiff, SourceInsideAMesh) {
 
 // Pixels whose hits are all at least `margin_mm` from their triangle's edges and not grazing
 // (|cos| between the ray and the normal >= min_cos): there the chord is smooth in the pose.
-std::vector<char> smooth_mask(const std::vector<SceneMesh>& meshes, const Imager& im, const Pose& pose, double margin_mm,
-                              double min_cos, int* kept) {
+std::vector<char> smooth_mask(const std::vector<SceneMesh>& meshes, const Imager& im, const Pose& pose,
+                              double margin_mm, double min_cos, int* kept) {
   std::vector<char> mask(static_cast<size_t>(im.cols) * im.rows, 1);
   const Eigen::Isometry3d T = pose.T_ct_w();
   const Vec3 a = T * im.source_w_mm;
@@ -260,7 +267,8 @@ void check_mesh_derivatives(const std::vector<SceneMesh>& meshes, const Imager& 
   opt.label = "mesh chords";
   opt.scale_floor = 1e-4;  // U per mm or degree: a parameter the chords do not depend on (0 +- rounding)
   ASSERT_GT(kept, 100);
-  const auto report = test::check_pose_derivatives(r, im, pose, test::pose_steps(pose, 2e-3, 2e-3, 2e-5), opt);
+  const auto report =
+      test::check_pose_derivatives(r, im, pose, test::pose_steps(pose, 2e-3, 2e-3, 2e-5), opt);
   for (size_t k = 0; k < pose.values.size(); ++k) {
     EXPECT_LT(report.param(k).rel_rms, 1e-6) << report.to_string();
     EXPECT_LT(report.param(k).rel_max, 1e-5) << report.to_string();
@@ -270,7 +278,8 @@ void check_mesh_derivatives(const std::vector<SceneMesh>& meshes, const Imager& 
 TEST(MeshDerivatives, MatchRichardsonAwayFromSilhouettesAndEdges) {
   std::vector<SceneMesh> meshes;
   meshes.push_back(shape_mesh(make_sphere(25, 24, 12), 0.2, rotation_euler_deg(10, 20, 30), Vec3(-20, 5, 3)));
-  meshes.push_back(shape_mesh(make_cup(22, 5, 4, 32, 12), 0.5, rotation_euler_deg(60, -30, 0), Vec3(25, -4, -6)));
+  meshes.push_back(
+      shape_mesh(make_cup(22, 5, 4, 32, 12), 0.5, rotation_euler_deg(60, -30, 0), Vec3(25, -4, -6)));
   const Imager im = ap_imager(64, 48, 1.6);
   check_mesh_derivatives(meshes, im, test::euler_pose({1.5, -2, 0.5, 3, -4, 7}, Vec3(2, 1, -3)));
   check_mesh_derivatives(meshes, im, test::quaternion_pose({0.9, 0.1, -0.2, 0.3, 2, -1, 4}));
@@ -279,7 +288,8 @@ TEST(MeshDerivatives, MatchRichardsonAwayFromSilhouettesAndEdges) {
 TEST(MeshDerivatives, SourceInsideAMeshMatchesRichardson) {
   // The source inside a cylinder (its chord starts at t = 0, which does not move in t).
   std::vector<SceneMesh> meshes;
-  meshes.push_back(shape_mesh(make_cylinder(60, 300, 24, 3), 0.05, rotation_euler_deg(90, 10, 5), Vec3(3, -10, 2)));
+  meshes.push_back(
+      shape_mesh(make_cylinder(60, 300, 24, 3), 0.05, rotation_euler_deg(90, 10, 5), Vec3(3, -10, 2)));
   const Imager im = ap_imager(40, 40, 3.0, 100, 400);
   check_mesh_derivatives(meshes, im, test::euler_pose({0.5, -1, 0.5, 2, -1, 3}));
 }
@@ -314,13 +324,16 @@ TEST(MeshDerivatives, ConvergeToTheSmoothEllipsoid) {
   std::printf("\n");
   std::vector<double> prev(names.size() + 1, 0.0), order(names.size() + 1, 0.0), last(names.size() + 1, 0.0);
   for (int n : {16, 32, 64, 128}) {
-    const MeshCompositor r("analytic", nullptr, one(make_scene_mesh(make_ellipsoid(semi.x(), semi.y(), semi.z(), 2 * n, n), mu, "e")),
-                           nullptr);
+    const MeshCompositor r(
+        "analytic", nullptr,
+        one(make_scene_mesh(make_ellipsoid(semi.x(), semi.y(), semi.z(), 2 * n, n), mu, "e")), nullptr);
     const Image img = r.render(im, pose, request(false, true));
     auto rms = [&](const std::string& ch, double* ref_rms) {
       double e2 = 0, r2 = 0, count = 0;
       for (size_t q = 0; q < inner.size(); ++q)
-        if (inner[q]) e2 += std::pow(img.channel(ch)[q] - ref.channel(ch)[q], 2), r2 += std::pow(ref.channel(ch)[q], 2), ++count;
+        if (inner[q])
+          e2 += std::pow(img.channel(ch)[q] - ref.channel(ch)[q], 2), r2 += std::pow(ref.channel(ch)[q], 2),
+              ++count;
       if (ref_rms) *ref_rms = std::sqrt(r2 / count);
       return std::sqrt(e2 / count);
     };
@@ -349,7 +362,8 @@ TEST(MeshDerivatives, ConvergeToTheSmoothEllipsoid) {
 
 TEST(MeshComposite, BitIdenticalForEveryThreadCount) {
   const Volume mu = test_volume();
-  const SceneMesh cup = shape_mesh(make_cup(20, 4, 3, 96, 32), 0.12, rotation_euler_deg(30, -20, 10), Vec3(5, -3, 2));
+  const SceneMesh cup =
+      shape_mesh(make_cup(20, 4, 3, 96, 32), 0.12, rotation_euler_deg(30, -20, 10), Vec3(5, -3, 2));
   const MeshCompositor comp("trilinear", std::make_unique<TrilinearIntegrator>(mu), one(cup),
                             voxel_box_support(mu, -1, 1));
   const Imager im = ap_imager(70, 50, 1.3);
@@ -360,7 +374,8 @@ TEST(MeshComposite, BitIdenticalForEveryThreadCount) {
     images.push_back(comp.render(im, pose, request(true, true)));
   }
   for (size_t k = 1; k < images.size(); ++k)
-    for (size_t ch = 0; ch < images[0].channels.size(); ++ch) EXPECT_EQ(images[k].channels[ch], images[0].channels[ch]);
+    for (size_t ch = 0; ch < images[0].channels.size(); ++ch)
+      EXPECT_EQ(images[k].channels[ch], images[0].channels[ch]);
 }
 
 // --- scenes ---------------------------------------------------------------------------------------
@@ -377,14 +392,16 @@ nlohmann::json mesh_scene_json(const nlohmann::json& volume, const std::string& 
 TEST(MeshScene, ParsesShapesFilesAndPlacements) {
   const auto dir = test::scratch_dir();
   write_obj(make_box(10, 20, 30), dir / "box.obj");
-  const nlohmann::json cup = {{"type", "cup"}, {"outer_radius_mm", 27}, {"thickness_mm", 5}, {"rim_height_mm", 2},
-                              {"n_azimuth", 32}, {"n_polar", 8}};
-  const Scene s = parse_scene(
-      mesh_scene_json({{"phantom", "shepp-logan-modified"},
-                       {"meshes",
-                        {{{"shape", cup}, {"mu_per_mm", 0.12}, {"T_ct_mesh", {0, -1, 0, 10, 1, 0, 0, 20, 0, 0, 1, 30, 0, 0, 0, 1}}},
-                         {{"file", "box.obj"}, {"mu_per_mm", 0.3}}}}}),
-      dir / "scene.json");
+  const nlohmann::json cup = {{"type", "cup"},      {"outer_radius_mm", 27}, {"thickness_mm", 5},
+                              {"rim_height_mm", 2}, {"n_azimuth", 32},       {"n_polar", 8}};
+  const Scene s =
+      parse_scene(mesh_scene_json({{"phantom", "shepp-logan-modified"},
+                                   {"meshes",
+                                    {{{"shape", cup},
+                                      {"mu_per_mm", 0.12},
+                                      {"T_ct_mesh", {0, -1, 0, 10, 1, 0, 0, 20, 0, 0, 1, 30, 0, 0, 0, 1}}},
+                                     {{"file", "box.obj"}, {"mu_per_mm", 0.3}}}}}),
+                  dir / "scene.json");
   ASSERT_EQ(s.volume.meshes.size(), 2u);
   EXPECT_TRUE(s.volume.has_base());
   EXPECT_EQ(s.volume.meshes[0].shape->type, "cup");
@@ -399,10 +416,12 @@ TEST(MeshScene, ParsesShapesFilesAndPlacements) {
   ASSERT_NE(comp, nullptr);
   EXPECT_NEAR(signed_volume_mm3(comp->meshes()[1].chords->mesh()), 6000.0, 1e-9);
   // Meshes alone.
-  const Scene alone = parse_scene(mesh_scene_json({{"meshes", {{{"file", "box.obj"}, {"mu_per_mm", 0.3}}}}}, "exact"),
-                                  dir / "scene.json");
+  const Scene alone =
+      parse_scene(mesh_scene_json({{"meshes", {{{"file", "box.obj"}, {"mu_per_mm", 0.3}}}}}, "exact"),
+                  dir / "scene.json");
   EXPECT_FALSE(alone.volume.has_base());
-  const Image img = make_renderer(alone, load_scene_data(alone))->render(alone.imagers[0], alone.poses[0], request(true, false));
+  const Image img = make_renderer(alone, load_scene_data(alone))
+                        ->render(alone.imagers[0], alone.poses[0], request(true, false));
   double umax = 0;
   for (double u : img.channel("U")) umax = std::max(umax, u);
   EXPECT_NEAR(umax, 0.3 * 20 * (1500.0 / 1500.0), 0.3);  // the box's 20 mm along y, slightly oblique
@@ -420,26 +439,40 @@ TEST(MeshSceneBadArg, OneLineErrorsNamingTheField) {
                      {"volume.meshes[0]", "exactly one of"});
   test::expect_error(parse(scene_with({{"shape", {{"type", "torus"}}}, {"mu_per_mm", 1}})),
                      {"volume.meshes[0].shape.type", "torus"});
-  test::expect_error(parse(scene_with({{"shape", {{"type", "cup"}, {"outer_radius_mm", 10}, {"thickness_mm", 10}}}, {"mu_per_mm", 1}})),
-                     {"thickness_mm", "outer_radius_mm"});
-  test::expect_error(parse(scene_with({{"shape", {{"type", "sphere"}, {"radius_mm", -1}}}, {"mu_per_mm", 1}})),
-                     {"radius_mm", "> 0"});
-  test::expect_error(parse(scene_with({{"shape", {{"type", "sphere"}, {"radius_mm", 1}, {"n_azimuth", 65536}, {"n_polar", 65536}}},
-                                       {"mu_per_mm", 1}})),
-                     {"volume.meshes[0].shape", "triangles"});
+  test::expect_error(
+      parse(scene_with(
+          {{"shape", {{"type", "cup"}, {"outer_radius_mm", 10}, {"thickness_mm", 10}}}, {"mu_per_mm", 1}})),
+      {"thickness_mm", "outer_radius_mm"});
+  test::expect_error(
+      parse(scene_with({{"shape", {{"type", "sphere"}, {"radius_mm", -1}}}, {"mu_per_mm", 1}})),
+      {"radius_mm", "> 0"});
+  test::expect_error(
+      parse(scene_with(
+          {{"shape", {{"type", "sphere"}, {"radius_mm", 1}, {"n_azimuth", 65536}, {"n_polar", 65536}}},
+           {"mu_per_mm", 1}})),
+      {"volume.meshes[0].shape", "triangles"});
   test::expect_error(parse(scene_with({{"shape", sphere}, {"mu_per_mm", -0.1}})), {"mu_per_mm", ">= 0"});
-  test::expect_error(parse(scene_with({{"shape", sphere}, {"mu_per_mm", 1}, {"T_ct_mesh", {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1}}})),
+  test::expect_error(parse(scene_with({{"shape", sphere},
+                                       {"mu_per_mm", 1},
+                                       {"T_ct_mesh", {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1}}})),
                      {"T_ct_mesh", "last row"});
-  test::expect_error(parse(scene_with({{"shape", sphere}, {"mu_per_mm", 1}, {"T_ct_mesh", {1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1}}})),
+  test::expect_error(parse(scene_with({{"shape", sphere},
+                                       {"mu_per_mm", 1},
+                                       {"T_ct_mesh", {1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1}}})),
                      {"T_ct_mesh", "not invertible"});
-  test::expect_error(parse(scene_with({{"shape", sphere}, {"mu_per_mm", 1}, {"T_ct_mesh", {1, 0, 0}}})), {"T_ct_mesh"});
-  test::expect_error(parse(mesh_scene_json({{"meshes", nlohmann::json::array()}})), {"volume.meshes", "non-empty"});
-  test::expect_error(parse(mesh_scene_json({{"meshes", {{{"shape", sphere}, {"mu_per_mm", 1}}}}, {"voxels", {4, 4, 4}},
+  test::expect_error(parse(scene_with({{"shape", sphere}, {"mu_per_mm", 1}, {"T_ct_mesh", {1, 0, 0}}})),
+                     {"T_ct_mesh"});
+  test::expect_error(parse(mesh_scene_json({{"meshes", nlohmann::json::array()}})),
+                     {"volume.meshes", "non-empty"});
+  test::expect_error(parse(mesh_scene_json({{"meshes", {{{"shape", sphere}, {"mu_per_mm", 1}}}},
+                                            {"voxels", {4, 4, 4}},
                                             {"extent", {{0, 0, 0}, {1, 1, 1}}}})),
                      {"volume", "voxelise"});
   // Methods that do not composite meshes.
   nlohmann::json tg = scene_with({{"shape", sphere}, {"mu_per_mm", 1}}, "transgraph");
-  tg["volume"] = {{"phantom", "shepp-logan"}, {"voxels", {8, 8, 8}}, {"extent", {{-100, -100, -100}, {100, 100, 100}}},
+  tg["volume"] = {{"phantom", "shepp-logan"},
+                  {"voxels", {8, 8, 8}},
+                  {"extent", {{-100, -100, -100}, {100, 100, 100}}},
                   {"meshes", {{{"shape", sphere}, {"mu_per_mm", 1}}}}};
   tg["render"]["transgraph"] = "t.tg";
   test::expect_error(parse(tg), {"volume.meshes", "transgraph", "not in it"});
@@ -458,11 +491,13 @@ TEST(MeshSceneBadArg, BadMeshFilesAreRefusedNamingTheFile) {
   TriangleMesh flipped = make_box(10, 10, 10);
   flip_orientation(flipped);
   write_obj(flipped, dir / "inside_out.obj");
-  test::write_text(dir / "nan.obj", "v 0 0 0\nv 1 0 0\nv 0 nan 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n");
+  test::write_text(dir / "nan.obj",
+                   "v 0 0 0\nv 1 0 0\nv 0 nan 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n");
   test::write_text(dir / "garbage.stl", "not a mesh");
   for (const std::string name : {"open.obj", "inside_out.obj", "nan.obj", "garbage.stl", "missing.ply"}) {
     SCOPED_TRACE(name);
-    const Scene s = parse_scene(mesh_scene_json({{"meshes", {{{"file", name}, {"mu_per_mm", 1}}}}}, "exact"), dir / "s.json");
+    const Scene s = parse_scene(mesh_scene_json({{"meshes", {{{"file", name}, {"mu_per_mm", 1}}}}}, "exact"),
+                                dir / "s.json");
     test::expect_error([&] { make_renderer(s, load_scene_data(s)); }, {name});
   }
 }
@@ -470,9 +505,12 @@ TEST(MeshSceneBadArg, BadMeshFilesAreRefusedNamingTheFile) {
 TEST(MeshCli, DrrWithMeshesEndToEndAndErrorsLeaveNoFile) {
   const auto dir = test::scratch_dir();
   write_obj(make_cup(27, 5, 3, 64, 16), dir / "cup.obj");
-  nlohmann::json j = mesh_scene_json(
-      {{"phantom", "shepp-logan-modified"},
-       {"meshes", {{{"file", "cup.obj"}, {"mu_per_mm", 0.12}, {"T_ct_mesh", {1, 0, 0, 30, 0, 0, -1, 0, 0, 1, 0, -20, 0, 0, 0, 1}}}}}});
+  nlohmann::json j =
+      mesh_scene_json({{"phantom", "shepp-logan-modified"},
+                       {"meshes",
+                        {{{"file", "cup.obj"},
+                          {"mu_per_mm", 0.12},
+                          {"T_ct_mesh", {1, 0, 0, 30, 0, 0, -1, 0, 0, 1, 0, -20, 0, 0, 0, 1}}}}}});
   j["render"]["derivatives"] = true;
   j["output"] = {{"path", "out.exr"}};
   test::write_text(dir / "scene.json", j.dump());
@@ -494,11 +532,14 @@ TEST(MeshCli, DrrWithMeshesEndToEndAndErrorsLeaveNoFile) {
   EXPECT_EQ(std::count(bad.output.begin(), bad.output.end(), '\n'), 1) << bad.output;
   EXPECT_FALSE(std::filesystem::exists(dir / "bad.exr"));
   // A Transgraph build refuses meshes.
-  j["volume"] = {{"phantom", "shepp-logan"}, {"voxels", {8, 8, 8}}, {"extent", {{-100, -100, -100}, {100, 100, 100}}},
+  j["volume"] = {{"phantom", "shepp-logan"},
+                 {"voxels", {8, 8, 8}},
+                 {"extent", {{-100, -100, -100}, {100, 100, 100}}},
                  {"meshes", {{{"file", "cup.obj"}, {"mu_per_mm", 0.12}}}}};
   j["render"] = {{"method", "trilinear"}};
   test::write_text(dir / "tg.json", j.dump());
-  const auto tg = test::run_cli("transgraph build " + (dir / "tg.json").string() + " --out " + (dir / "t.tg").string());
+  const auto tg =
+      test::run_cli("transgraph build " + (dir / "tg.json").string() + " --out " + (dir / "t.tg").string());
   EXPECT_NE(tg.exit_code, 0);
   EXPECT_NE(tg.output.find("volume.meshes"), std::string::npos) << tg.output;
   EXPECT_FALSE(std::filesystem::exists(dir / "t.tg"));
@@ -514,13 +555,16 @@ nlohmann::json pelvis_cup_scene(const std::filesystem::path& ct) {
   const double c = std::sqrt(0.5);
   return nlohmann::json::parse(R"({
     "scene": "drrlab-1",
-    "volume": { "file": ")" + ct.string() + R"(",
+    "volume": { "file": ")" + ct.string() +
+                               R"(",
                 "meshes": [ { "shape": { "type": "cup", "outer_radius_mm": 27, "thickness_mm": 4,
                                          "rim_height_mm": 2, "n_azimuth": 128, "n_polar": 48 },
                               "mu_per_mm": 0.12,
-                              "T_ct_mesh": [)" + std::to_string(-c) + ", 0, " + std::to_string(c) + R"(, 88.0,
+                              "T_ct_mesh": [)" +
+                               std::to_string(-c) + ", 0, " + std::to_string(c) + R"(, 88.0,
                                             0, 1, 0, -134.3,
-                                            )" + std::to_string(-c) + ", 0, " + std::to_string(-c) + R"(, 112.3,
+                                            )" +
+                               std::to_string(-c) + ", 0, " + std::to_string(-c) + R"(, 112.3,
                                             0, 0, 0, 1] } ] },
     "attenuation": { "model": "hu", "mu_water": 0.02 },
     "imagers": [ { "name": "ap", "source": [-3.54, -1161.32, 180.0],
@@ -542,7 +586,8 @@ TEST(MeshRealCt, PelvisWithACupIsTheCtPlusTheCup) {
   const auto comp = make_renderer(with, data), ct = make_renderer(without, data);
   const MeshCompositor cup("exact", nullptr, load_scene_meshes(with.volume.meshes), nullptr);
   const RenderRequest req = request(true, false);
-  const Image a = comp->render(with.imagers[0], with.poses[0], req), b = ct->render(with.imagers[0], with.poses[0], req),
+  const Image a = comp->render(with.imagers[0], with.poses[0], req),
+              b = ct->render(with.imagers[0], with.poses[0], req),
               m = cup.render(with.imagers[0], with.poses[0], req);
   int covered = 0;
   double umax = 0;

@@ -174,8 +174,8 @@ void trace_meshes(const std::vector<SceneMesh>& meshes, const Vec3& a_ct, const 
   }
 }
 
-MeshCompositor::MeshCompositor(std::string method, std::unique_ptr<Renderer> base, std::vector<SceneMesh> meshes,
-                               SupportFunction support)
+MeshCompositor::MeshCompositor(std::string method, std::unique_ptr<Renderer> base,
+                               std::vector<SceneMesh> meshes, SupportFunction support)
     : method_(std::move(method)),
       base_(std::move(base)),
       meshes_(std::move(meshes)),
@@ -184,8 +184,8 @@ MeshCompositor::MeshCompositor(std::string method, std::unique_ptr<Renderer> bas
   for (size_t i = 0; i < meshes_.size(); ++i) warned_[i] = false;
 }
 
-void MeshCompositor::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request, Image& image,
-                                 RenderStats* stats) const {
+void MeshCompositor::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,
+                                 Image& image, RenderStats* stats) const {
   const std::vector<std::string> names = render_channel_names(request, pose);
   if (base_)
     base_->render_into(imager, pose, request, image, stats);
@@ -212,48 +212,52 @@ void MeshCompositor::render_into(const Imager& imager, const Pose& pose, const R
   // The base counted the rays and the progress; the mesh pass counts them only for meshes alone.
   RenderRequest pass = request;
   if (base_) pass.progress = nullptr;
-  for_each_tile(
-      imager.rows, imager.cols, pass, base_ ? nullptr : stats, [&](const auto& rows, const auto& cols) {
-        MeshRayScratch scratch;
-        MeshRayResult ray;
-        std::vector<Vec3> db_ct(dU.size());
-        std::vector<int64_t> flagged_here(meshes_.size(), 0);
-        for (int r = rows.begin(); r < rows.end(); ++r)
-          for (int c = cols.begin(); c < cols.end(); ++c) {
-            const size_t n = static_cast<size_t>(r) * static_cast<size_t>(imager.cols) + static_cast<size_t>(c);
-            if (base_ && valid && !((*valid)[n] > 0.5)) continue;  // an invalid pixel stays as the base left it
-            const Vec3 p_w = imager.pixel_center_w(c, r);
-            const Vec3 b_ct = T_ct_w * p_w;
-            for (size_t k = 0; k < dU.size(); ++k) db_ct[k] = J.dp_ct(k, p_w);
-            trace_meshes(meshes_, a_ct, b_ct, da_ct.data(), db_ct.data(), dU.size(), want_union, support, scratch,
-                         ray, &flagged_here);
-            if (base_) {
-              if (U) (*U)[n] += ray.U;
-              if (L) (*L)[n] += ray.beyond_support_mm;
-              for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] += ray.dU[k];
-            } else {
-              if (U) (*U)[n] = ray.U;
-              if (L) (*L)[n] = ray.chord_union_mm;
-              for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] = ray.dU[k];
-            }
-          }
-        for (size_t i = 0; i < meshes_.size(); ++i)
-          if (flagged_here[i]) flagged[i] += flagged_here[i];
-        return int64_t{0};
-      });
+  for_each_tile(imager.rows, imager.cols, pass, base_ ? nullptr : stats,
+                [&](const auto& rows, const auto& cols) {
+                  MeshRayScratch scratch;
+                  MeshRayResult ray;
+                  std::vector<Vec3> db_ct(dU.size());
+                  std::vector<int64_t> flagged_here(meshes_.size(), 0);
+                  for (int r = rows.begin(); r < rows.end(); ++r)
+                    for (int c = cols.begin(); c < cols.end(); ++c) {
+                      const size_t n =
+                          static_cast<size_t>(r) * static_cast<size_t>(imager.cols) + static_cast<size_t>(c);
+                      if (base_ && valid && !((*valid)[n] > 0.5))
+                        continue;  // an invalid pixel stays as the base left it
+                      const Vec3 p_w = imager.pixel_center_w(c, r);
+                      const Vec3 b_ct = T_ct_w * p_w;
+                      for (size_t k = 0; k < dU.size(); ++k) db_ct[k] = J.dp_ct(k, p_w);
+                      trace_meshes(meshes_, a_ct, b_ct, da_ct.data(), db_ct.data(), dU.size(), want_union,
+                                   support, scratch, ray, &flagged_here);
+                      if (base_) {
+                        if (U) (*U)[n] += ray.U;
+                        if (L) (*L)[n] += ray.beyond_support_mm;
+                        for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] += ray.dU[k];
+                      } else {
+                        if (U) (*U)[n] = ray.U;
+                        if (L) (*L)[n] = ray.chord_union_mm;
+                        for (size_t k = 0; k < dU.size(); ++k) (*dU[k])[n] = ray.dU[k];
+                      }
+                    }
+                  for (size_t i = 0; i < meshes_.size(); ++i)
+                    if (flagged_here[i]) flagged[i] += flagged_here[i];
+                  return int64_t{0};
+                });
   for (size_t i = 0; i < meshes_.size(); ++i) {
     const int64_t count = flagged[i].load();
     if (!count) continue;
     if (stats) stats->flagged_mesh_rays += count;
     if (!warned_[i].exchange(true))
-      std::fprintf(stderr,
-                   "drrlab: warning: mesh %s: %lld rays with an odd or inconsistent hit sequence (their chord is "
-                   "the walked sum, their derivatives 0); is the mesh self-intersecting?\n",
-                   meshes_[i].chords->name().c_str(), static_cast<long long>(count));
+      std::fprintf(
+          stderr,
+          "drrlab: warning: mesh %s: %lld rays with an odd or inconsistent hit sequence (their chord is "
+          "the walked sum, their derivatives 0); is the mesh self-intersecting?\n",
+          meshes_[i].chords->name().c_str(), static_cast<long long>(count));
   }
 }
 
-std::unique_ptr<Renderer> with_meshes(const Scene& scene, std::unique_ptr<Renderer> base, SupportFunction support) {
+std::unique_ptr<Renderer> with_meshes(const Scene& scene, std::unique_ptr<Renderer> base,
+                                      SupportFunction support) {
   if (scene.volume.meshes.empty()) return base;
   std::string method = base ? base->method() : scene.render.method;
   return std::make_unique<MeshCompositor>(std::move(method), std::move(base),

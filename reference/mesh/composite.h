@@ -73,11 +73,11 @@ SupportFunction voxel_box_support(const Volume& mu, double lo_index, double hi_i
 // One segment through the meshes (a_ct -> b_ct; with derivatives, da/db the ends' velocities per
 // pose parameter). The compositor's per-pixel step, public for tests and benchmarks.
 struct MeshRayResult {
-  double U = 0.0;                 // sum_i mu_i chord_i
-  double chord_union_mm = 0.0;    // |d| measure(M) (meshes alone)
-  double beyond_support_mm = 0.0; // |d| measure(M \ S) (when a support is given)
-  std::vector<double> dU;         // sum_i mu_i dchord_i per parameter (when derivatives)
-  int flagged = 0;                // meshes whose hit sequence was flagged on this ray
+  double U = 0.0;                  // sum_i mu_i chord_i
+  double chord_union_mm = 0.0;     // |d| measure(M) (meshes alone)
+  double beyond_support_mm = 0.0;  // |d| measure(M \ S) (when a support is given)
+  std::vector<double> dU;          // sum_i mu_i dchord_i per parameter (when derivatives)
+  int flagged = 0;                 // meshes whose hit sequence was flagged on this ray
 };
 struct MeshRayScratch {
   std::vector<ChordHit> hits;
@@ -85,7 +85,8 @@ struct MeshRayScratch {
 };
 void trace_meshes(const std::vector<SceneMesh>& meshes, const Vec3& a_ct, const Vec3& b_ct, const Vec3* da_ct,
                   const Vec3* db_ct, size_t parameters, bool want_union, const SupportFunction* support,
-                  MeshRayScratch& scratch, MeshRayResult& out, std::vector<int64_t>* flagged_per_mesh = nullptr);
+                  MeshRayScratch& scratch, MeshRayResult& out,
+                  std::vector<int64_t>* flagged_per_mesh = nullptr);
 
 class MeshCompositor : public Renderer {
  public:
@@ -110,6 +111,7 @@ class MeshCompositor : public Renderer {
 
 // The method factory's wrapper: the base renderer alone when the scene has no meshes, else the
 // compositor (with a null base for meshes alone).
-std::unique_ptr<Renderer> with_meshes(const Scene& scene, std::unique_ptr<Renderer> base, SupportFunction support);
+std::unique_ptr<Renderer> with_meshes(const Scene& scene, std::unique_ptr<Renderer> base,
+                                      SupportFunction support);
 
 }  // namespace drrlab

@@ -41,7 +41,8 @@ constexpr double kSemiX = 40, kSemiY = 30, kSemiZ = 25, kMu = 0.02;
 
 // The cup and its placement of tests/mesh_composite_test.cpp (the femoral head's centre in the pelvis
 // CT, the opening 45 degrees lateral and down), at 100k triangles.
-nlohmann::json pelvis_scene(const std::filesystem::path& ct, bool with_cup, const std::filesystem::path& out_exr) {
+nlohmann::json pelvis_scene(const std::filesystem::path& ct, bool with_cup,
+                            const std::filesystem::path& out_exr) {
   const Imager im = bench::ap_imager(Vec3(-3.54, -161.32, 180.0), 256);
   nlohmann::json volume = {{"file", ct.string()}};
   if (with_cup) {
@@ -81,8 +82,10 @@ double best_of(int repeats, F&& f) {
   return bench::minimum(t);
 }
 
-void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path& out, std::vector<Series>& series) {
-  const EllipsoidPhantom smooth({{Vec3::Zero(), Vec3(kSemiX, kSemiY, kSemiZ), Vec3::Zero(), kMu}}, "ellipsoid");
+void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path& out,
+                         std::vector<Series>& series) {
+  const EllipsoidPhantom smooth({{Vec3::Zero(), Vec3(kSemiX, kSemiY, kSemiZ), Vec3::Zero(), kMu}},
+                                "ellipsoid");
   Imager im = bench::ap_imager(Vec3::Zero(), 256);
   im.du_mm = im.dv_mm = 160.0 / 256;
   const Pose pose;
@@ -102,14 +105,15 @@ void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path&
     }
     return std::pair{std::sqrt(e2 / r2), emax / kMu};  // relative RMS of U; max chord error in mm
   };
-  std::printf("\nSmooth ellipsoid (%.0f x %.0f x %.0f mm), %dx%d AP view, %lld rays hit it; closed form %.2f ms\n",
-              kSemiX, kSemiY, kSemiZ, im.cols, im.rows, static_cast<long long>(hit_rays), 1e3 * t_analytic);
+  std::printf(
+      "\nSmooth ellipsoid (%.0f x %.0f x %.0f mm), %dx%d AP view, %lld rays hit it; closed form %.2f ms\n",
+      kSemiX, kSemiY, kSemiZ, im.cols, im.rows, static_cast<long long>(hit_rays), 1e3 * t_analytic);
   std::printf("%-10s %10s %10s %10s %10s %12s %12s %7s %12s\n", "renderer", "size", "setup ms", "render ms",
               "ns/hit ray", "U rel rms", "max err mm", "order", "ms with dU");
   bench::Csv csv(
       "renderer,size,triangles_or_voxels,setup_ms,render_ms,ns_per_hit_ray,u_rel_rms,max_chord_err_mm,order,"
       "render_with_derivatives_ms,analytic_ms");
-  Series mesh{"mesh chords (Embree + exact)", {}, {}, {}, true}, vox{"voxelised + exact caster", {}, {}, {}, true};
+  Series mesh{"mesh chords", {}, {}, {}, true}, vox{"voxelised, exact", {}, {}, {}, true};
   double prev_err = 0, prev_h = 0;
   for (int n : {5, 8, 16, 25, 50, 80, 158, 250, 500}) {
     std::unique_ptr<MeshCompositor> r;
@@ -131,14 +135,21 @@ void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path&
     const double h = 1.0 / n;
     const double order = prev_err > 0 ? std::log(prev_err / rel) / std::log(prev_h / h) : NAN;
     prev_err = rel, prev_h = h;
-    std::printf("%-10s %10lld %10.1f %10.2f %10.0f %12.3e %12.3e %7s %12.2f\n", "mesh", static_cast<long long>(triangles),
-                1e3 * setup, 1e3 * t, 1e9 * t / static_cast<double>(hit_rays), rel, emax,
-                bench::fmt_or_dash("%.2f", order).c_str(), 1e3 * td);
+    std::printf("%-10s %10lld %10.1f %10.2f %10.0f %12.3e %12.3e %7s %12.2f\n", "mesh",
+                static_cast<long long>(triangles), 1e3 * setup, 1e3 * t,
+                1e9 * t / static_cast<double>(hit_rays), rel, emax, bench::fmt_or_dash("%.2f", order).c_str(),
+                1e3 * td);
     csv.cell("mesh").cell(triangles).cell(triangles).number(1e3 * setup).number(1e3 * t);
-    csv.number(1e9 * t / static_cast<double>(hit_rays)).number(rel).number(emax).number(order).number(1e3 * td);
+    csv.number(1e9 * t / static_cast<double>(hit_rays))
+        .number(rel)
+        .number(emax)
+        .number(order)
+        .number(1e3 * td);
     csv.number(1e3 * t_analytic).end_row();
     mesh.x.push_back(1e3 * t), mesh.y.push_back(rel);
-    mesh.point_labels.push_back(triangles >= 1000000 ? "1e6 tri" : triangles >= 100000 ? "1e5" : "");
+    const double decade = std::round(std::log10(static_cast<double>(triangles)));
+    const bool at_decade = std::abs(std::log10(static_cast<double>(triangles)) - decade) < 0.1;
+    mesh.point_labels.push_back(at_decade ? "1e" + std::to_string(static_cast<int>(decade)) + " tri" : "");
   }
   prev_err = 0;
   for (int m : {64, 96, 128, 192, 256}) {
@@ -152,10 +163,15 @@ void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path&
     const double h = 1.0 / m;
     const double order = prev_err > 0 ? std::log(prev_err / rel) / std::log(prev_h / h) : NAN;
     prev_err = rel, prev_h = h;
-    std::printf("%-10s %10s %10.1f %10.2f %10.0f %12.3e %12.3e %7s %12s\n", "voxels", (std::to_string(m) + "^3").c_str(),
-                1e3 * setup, 1e3 * t, 1e9 * t / static_cast<double>(hit_rays), rel, emax,
-                bench::fmt_or_dash("%.2f", order).c_str(), "-");
-    csv.cell("voxelised").cell(std::to_string(m) + "^3").cell(int64_t{m} * m * m).number(1e3 * setup).number(1e3 * t);
+    std::printf("%-10s %10s %10.1f %10.2f %10.0f %12.3e %12.3e %7s %12s\n", "voxels",
+                (std::to_string(m) + "^3").c_str(), 1e3 * setup, 1e3 * t,
+                1e9 * t / static_cast<double>(hit_rays), rel, emax, bench::fmt_or_dash("%.2f", order).c_str(),
+                "-");
+    csv.cell("voxelised")
+        .cell(std::to_string(m) + "^3")
+        .cell(int64_t{m} * m * m)
+        .number(1e3 * setup)
+        .number(1e3 * t);
     csv.number(1e9 * t / static_cast<double>(hit_rays)).number(rel).number(emax).number(order).cell("");
     csv.number(1e3 * t_analytic).end_row();
     vox.x.push_back(1e3 * t), vox.y.push_back(rel);
@@ -169,13 +185,15 @@ void run_ellipsoid_sweep(const MeshBenchOptions& o, const std::filesystem::path&
 }
 
 void run_pelvis_cup(const MeshBenchOptions& o, const std::filesystem::path& out) {
-  const std::filesystem::path ct = std::filesystem::absolute(bench::data_folder(o.data) / "abdomen_pelvis_ct_3mm.nii.gz");
+  const std::filesystem::path ct =
+      std::filesystem::absolute(bench::data_folder(o.data) / "abdomen_pelvis_ct_3mm.nii.gz");
   bench::require_shared_ct(ct);
   const std::filesystem::path scratch = out / "bench_mesh_scratch";
   bench::make_output_folder(scratch);
   const nlohmann::json j_ct = pelvis_scene(ct, false, scratch / "pelvis.exr");
   const nlohmann::json j_cup = pelvis_scene(ct, true, scratch / "pelvis_cup.exr");
-  const Scene s_ct = parse_scene(j_ct, scratch / "pelvis.json"), s_cup = parse_scene(j_cup, scratch / "pelvis_cup.json");
+  const Scene s_ct = parse_scene(j_ct, scratch / "pelvis.json"),
+              s_cup = parse_scene(j_cup, scratch / "pelvis_cup.json");
   const SceneData data = load_scene_data(s_ct);
   std::unique_ptr<Renderer> ct_alone = make_renderer(s_ct, data), with_cup;
   const double setup = bench::time_call([&] { with_cup = make_renderer(s_cup, data); });
@@ -184,18 +202,22 @@ void run_pelvis_cup(const MeshBenchOptions& o, const std::filesystem::path& out)
   const size_t triangles = comp->meshes()[0].chords->mesh().triangles.size();
   RenderRequest req;
   Image a, b;
-  const double t_ct = best_of(o.repeats, [&] { ct_alone->render_into(s_ct.imagers[0], s_ct.poses[0], req, a); });
-  const double t_cup = best_of(o.repeats, [&] { with_cup->render_into(s_cup.imagers[0], s_cup.poses[0], req, b); });
+  const double t_ct =
+      best_of(o.repeats, [&] { ct_alone->render_into(s_ct.imagers[0], s_ct.poses[0], req, a); });
+  const double t_cup =
+      best_of(o.repeats, [&] { with_cup->render_into(s_cup.imagers[0], s_cup.poses[0], req, b); });
   int64_t covered = 0;
   for (size_t n = 0; n < a.channel("U").size(); ++n) covered += b.channel("U")[n] != a.channel("U")[n];
   // Whole process: the same executable on the two scene files.
   std::vector<double> p_ct, p_cup;
   const std::string exe = std::filesystem::read_symlink("/proc/self/exe").string();
-  for (const auto& [j, file] : {std::pair{j_ct, scratch / "pelvis.json"}, std::pair{j_cup, scratch / "pelvis_cup.json"}}) {
+  for (const auto& [j, file] :
+       {std::pair{j_ct, scratch / "pelvis.json"}, std::pair{j_cup, scratch / "pelvis_cup.json"}}) {
     std::ofstream(file) << j.dump(2);
   }
   for (int r = 0; r < o.process_repeats; ++r)
-    for (const auto& [file, times] : {std::pair{scratch / "pelvis.json", &p_ct}, std::pair{scratch / "pelvis_cup.json", &p_cup}}) {
+    for (const auto& [file, times] :
+         {std::pair{scratch / "pelvis.json", &p_ct}, std::pair{scratch / "pelvis_cup.json", &p_cup}}) {
       const std::string cmd = "'" + exe + "' drr '" + file.string() + "' --quiet > /dev/null";
       const double t = bench::time_call([&] {
         if (std::system(cmd.c_str()) != 0) fail(file.string(), "drrlab drr failed in the benchmark");
@@ -203,14 +225,16 @@ void run_pelvis_cup(const MeshBenchOptions& o, const std::filesystem::path& out)
       times->push_back(t);
     }
   const double w_ct = bench::minimum(p_ct), w_cup = bench::minimum(p_cup);
-  std::printf("\nPelvis CT (%s) + cup of %zu triangles, 256x256 AP view, exact caster; %lld pixels see the cup\n",
-              ct.filename().string().c_str(), triangles, static_cast<long long>(covered));
+  std::printf(
+      "\nPelvis CT (%s) + cup of %zu triangles, 256x256 AP view, exact caster; %lld pixels see the cup\n",
+      ct.filename().string().c_str(), triangles, static_cast<long long>(covered));
   std::printf("%-28s %12s %12s %8s\n", "", "CT alone", "CT + cup", "ratio");
   std::printf("%-28s %12.2f %12.2f %8.3f\n", "render in-process (ms)", 1e3 * t_ct, 1e3 * t_cup, t_cup / t_ct);
   std::printf("%-28s %12.1f %12.1f %8.3f\n", "drrlab drr whole (ms)", 1e3 * w_ct, 1e3 * w_cup, w_cup / w_ct);
   std::printf("%-28s %12s %12.1f\n", "cup setup (ms)", "-", 1e3 * setup);
   bench::Csv csv(
-      "ct,cup_triangles,pixels,pixels_with_cup,ct_render_ms,ct_cup_render_ms,render_ratio,ct_process_ms,ct_cup_"
+      "ct,cup_triangles,pixels,pixels_with_cup,ct_render_ms,ct_cup_render_ms,render_ratio,ct_process_ms,ct_"
+      "cup_"
       "process_ms,process_ratio,cup_setup_ms");
   csv.cell(bench::ct_name(ct)).cell(static_cast<int64_t>(triangles)).cell(256 * 256).cell(covered);
   csv.number(1e3 * t_ct).number(1e3 * t_cup).number(t_cup / t_ct).number(1e3 * w_ct).number(1e3 * w_cup);
@@ -223,9 +247,11 @@ void run_pelvis_cup(const MeshBenchOptions& o, const std::filesystem::path& out)
 void add_bench_mesh_command(CLI::App* bench, Common& common) {
   auto opt = std::make_shared<MeshBenchOptions>();
   auto* cmd = bench->add_subcommand(
-      "mesh", "mesh chords: error and time against triangle count (1e2..1e6), a cup composited with the pelvis CT");
+      "mesh",
+      "mesh chords: error and time against triangle count (1e2..1e6), a cup composited with the pelvis CT");
   cmd->add_option("--out", opt->out, "output folder")->capture_default_str();
-  cmd->add_option("--data", opt->data, "folder of the shared CTs (default: $DRRLAB_DATA_DIR, else ../shared/data)");
+  cmd->add_option("--data", opt->data,
+                  "folder of the shared CTs (default: $DRRLAB_DATA_DIR, else ../shared/data)");
   cmd->add_option("--repeats", opt->repeats, "timed repeats per row (the best is reported)")
       ->check(CLI::Range(1, 1000))
       ->capture_default_str();
@@ -233,9 +259,11 @@ void add_bench_mesh_command(CLI::App* bench, Common& common) {
       ->check(CLI::Range(1, 100))
       ->capture_default_str();
   cmd->add_flag("--no-ct", opt->no_ct, "skip the pelvis + cup part");
-  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")->check(CLI::Range(0, 4096));
+  cmd->add_option("--threads", common.threads, "worker threads (default: all cores)")
+      ->check(CLI::Range(0, 4096));
   cmd->add_flag("--quiet,-q", common.quiet, "no progress bar");
-  cmd->footer("Writes OUT/bench_mesh.csv, OUT/bench_mesh_pelvis_cup.csv and OUT/bench_mesh_error_vs_time.png.");
+  cmd->footer(
+      "Writes OUT/bench_mesh.csv, OUT/bench_mesh_pelvis_cup.csv and OUT/bench_mesh_error_vs_time.png.");
   cmd->callback([opt, &common] {
     const auto guard = apply_common(common);
     const std::filesystem::path out(opt->out);
