@@ -98,3 +98,8 @@ foreach(module calib_geometry calib_distortion calib_projection calib_intensity 
   target_link_libraries(${module}_test PRIVATE drrlab::calib)
   add_dependencies(${module}_test drrlab)
 endforeach()
+
+# The Slurm job-array scripts (docs/slurm/) on a single-node Slurm started on localhost (.ci/slurm-test.sh;
+# without Slurm or root it runs the scripts with the job-array environment set by hand, and says so).
+add_test(NAME slurm_job_array COMMAND bash ${PROJECT_SOURCE_DIR}/.ci/slurm-test.sh ${PROJECT_BINARY_DIR})
+set_tests_properties(slurm_job_array PROPERTIES LABELS slow TIMEOUT 600)

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <nlohmann/json.hpp>
 
 #include "core/image.h"
@@ -278,6 +279,111 @@ namespace drrlab {
 namespace {
 
 // attenuation.mu_air_per_mm (seed eq. 3.3): U gains mu_air (|p3 - p0| - L), for every method that gives L.
+// --- the output path (output.compression, output.per_pose, --shard) --------------------------------
+
+// A phantom scene of `poses` poses and two imagers.
+json multi_pose_scene(const fs::path& out, int poses) {
+  json j = phantom_scene(out.string());
+  j["imagers"].push_back(j["imagers"][0]);
+  j["imagers"][1]["name"] = "lat";
+  j["imagers"][1]["source"] = {-500, 0, 0};
+  j["imagers"][1]["detector"]["center"] = {300, 0, 0};
+  j["imagers"][1]["detector"]["u"] = {0, 1, 0};
+  j["poses"] = json::array();
+  for (int p = 0; p < poses; ++p)
+    j["poses"].push_back(
+        {{"parameterization", "euler"}, {"values", {0.5 * p, -0.3 * p, 0.2, 2.0 * p, -p, 0.5}}});
+  return j;
+}
+
+std::string file_bytes(const fs::path& path) { return test::read_text(path); }
+
+TEST(CliOutput, EveryCompressionIsLosslessAndOneMultiPartFileHoldsEveryPose) {
+  const auto dir = test::scratch_dir();
+  std::map<std::string, uintmax_t> sizes;
+  std::vector<ExrPart> reference;
+  for (const std::string c : {"none", "rle", "zips", "zip", "piz"}) {
+    SCOPED_TRACE(c);
+    json j = multi_pose_scene(dir / (c + ".exr"), 3);
+    j["output"]["compression"] = c;
+    const auto r = run_cli("drr " + write_scene(dir, j, c + ".json").string() + " --quiet");
+    ASSERT_EQ(r.exit_code, 0) << r.output;
+    EXPECT_NE(r.output.find("6 images in"), std::string::npos) << r.output;
+    const auto parts = read_exr(dir / (c + "_0002.exr"));
+    ASSERT_EQ(parts.size(), 2u);
+    if (reference.empty()) reference = parts;
+    for (size_t k = 0; k < parts.size(); ++k) EXPECT_EQ(parts[k].image.channels, reference[k].image.channels);
+    sizes[c] = fs::file_size(dir / (c + "_0002.exr"));
+  }
+  EXPECT_LT(sizes["zip"], sizes["none"]);
+  EXPECT_LT(sizes["piz"], sizes["none"]);
+  // One multi-part file: parts "<imager>_<pose>", the same images as the per-pose files.
+  json j = multi_pose_scene(dir / "all.exr", 3);
+  j["output"]["per_pose"] = false;
+  const auto r = run_cli("drr " + write_scene(dir, j, "all.json").string() + " --quiet");
+  ASSERT_EQ(r.exit_code, 0) << r.output;
+  const auto all = read_exr(dir / "all.exr");
+  ASSERT_EQ(all.size(), 6u);
+  EXPECT_EQ(all[4].name, "ap_0002");
+  EXPECT_EQ(all[5].name, "lat_0002");
+  EXPECT_EQ(all[4].image.channels, reference[0].image.channels);
+  EXPECT_EQ(all[5].image.channels, reference[1].image.channels);
+  EXPECT_FALSE(fs::exists(dir / "all_0000.exr"));
+}
+
+TEST(CliOutput, ShardsWriteExactlyTheFilesOfTheWholeRun) {
+  const auto dir = test::scratch_dir();
+  fs::create_directories(dir / "whole");
+  fs::create_directories(dir / "shards");
+  const json whole = multi_pose_scene(dir / "whole" / "a.exr", 7);
+  ASSERT_EQ(run_cli("drr " + write_scene(dir, whole, "whole.json").string() + " --quiet").exit_code, 0);
+  const json sharded = multi_pose_scene(dir / "shards" / "a.exr", 7);
+  const auto scene = write_scene(dir, sharded, "shards.json");
+  for (int i = 0; i < 3; ++i) {
+    const auto r = run_cli("drr " + scene.string() + " --quiet --shard " + std::to_string(i) + "/3");
+    ASSERT_EQ(r.exit_code, 0) << r.output;
+  }
+  ASSERT_EQ(test::folder_entries(dir / "whole"), test::folder_entries(dir / "shards"));
+  EXPECT_EQ(test::folder_entries(dir / "whole").size(), 7u);
+  for (const std::string& f : test::folder_entries(dir / "whole")) {
+    // Byte for byte except the scene text in the header, which names the other output path.
+    const auto a = read_exr(dir / "whole" / f), b = read_exr(dir / "shards" / f);
+    ASSERT_EQ(a.size(), b.size());
+    for (size_t k = 0; k < a.size(); ++k) {
+      EXPECT_EQ(a[k].image.channels, b[k].image.channels) << f;
+      EXPECT_EQ(a[k].attributes.at("drrlab.pose"), b[k].attributes.at("drrlab.pose")) << f;
+    }
+  }
+  // The same scene file, sharded or not: the same bytes.
+  fs::remove_all(dir / "shards");
+  fs::create_directories(dir / "shards");
+  ASSERT_EQ(run_cli("drr " + scene.string() + " --quiet").exit_code, 0);
+  const auto single = test::folder_entries(dir / "shards");
+  std::map<std::string, std::string> bytes;
+  for (const std::string& f : single) bytes[f] = file_bytes(dir / "shards" / f);
+  fs::remove_all(dir / "shards");
+  fs::create_directories(dir / "shards");
+  for (const std::string i : {"1/2", "0/2"})
+    ASSERT_EQ(run_cli("drr " + scene.string() + " --quiet --shard " + i).exit_code, 0);
+  ASSERT_EQ(test::folder_entries(dir / "shards"), single);
+  for (const std::string& f : single) EXPECT_EQ(file_bytes(dir / "shards" / f), bytes[f]) << f;
+}
+
+TEST(CliOutputBadArg, CompressionAndShardErrors) {
+  const auto dir = test::scratch_dir();
+  json j = multi_pose_scene(dir / "a.exr", 2);
+  j["output"]["compression"] = "dwaa";
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet"), "output.compression", dir,
+                       {"scene.json"});
+  j["output"]["compression"] = "zip";
+  j["output"]["per_pose"] = false;
+  expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet --shard 0/2"),
+                       "output.per_pose", dir, {"scene.json"});
+  for (const std::string bad : {"2/2", "a/3", "1", "-1/2", "0/0"})
+    expect_clean_failure(run_cli("drr " + write_scene(dir, j).string() + " --quiet --shard " + bad),
+                         "--shard", dir, {"scene.json"});
+}
+
 TEST(CliAirAttenuation, AddsMuAirTimesTheLengthOutsideTheVolume) {
   const auto dir = test::scratch_dir();
   const double mu_air = 1e-3;

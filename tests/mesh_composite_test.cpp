@@ -519,6 +519,24 @@ TEST(MeshCli, DrrWithMeshesEndToEndAndErrorsLeaveNoFile) {
   const auto parts = read_exr(dir / "out.exr");
   ASSERT_EQ(parts.size(), 1u);
   EXPECT_EQ(parts[0].image.names.size(), 8u);  // U, L, six derivatives
+  // Two overlapping boxes in one file (valid to the checks, but self-intersecting): the rays through the
+  // overlap are flagged, counted in the EXR and warned about, naming the file.
+  TriangleMesh overlap = make_box(40, 40, 40);
+  TriangleMesh second = make_box(40, 40, 40);
+  transform_mesh(second, Mat3::Identity(), Vec3(15, 0, 10));
+  append_mesh(overlap, second);
+  write_obj(overlap, dir / "overlap.obj");
+  nlohmann::json jo = j;
+  jo["volume"]["meshes"][0]["file"] = "overlap.obj";
+  jo["output"]["path"] = "overlap.exr";
+  test::write_text(dir / "overlap.json", jo.dump());
+  const auto flagged = test::run_cli("drr " + (dir / "overlap.json").string() + " --quiet");
+  ASSERT_EQ(flagged.exit_code, 0) << flagged.output;
+  EXPECT_NE(flagged.output.find("warning: mesh " + (dir / "overlap.obj").string()), std::string::npos)
+      << flagged.output;
+  const auto flagged_parts = read_exr(dir / "overlap.exr");
+  ASSERT_TRUE(flagged_parts[0].attributes.count("drrlab.flagged_mesh_rays"));
+  EXPECT_GT(std::stoll(flagged_parts[0].attributes.at("drrlab.flagged_mesh_rays")), 0);
   // A file that is not closed: a one-line error naming it, exit 1, no output.
   TriangleMesh open = make_cup(27, 5, 3, 16, 4);
   open.triangles.resize(open.triangles.size() - 1);

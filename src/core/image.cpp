@@ -9,6 +9,7 @@
 #include <ImfOutputPart.h>
 #include <ImfPartType.h>
 #include <ImfStringAttribute.h>
+#include <ImfThreading.h>
 
 #include <algorithm>
 #include <cmath>
@@ -163,7 +164,35 @@ const std::vector<double>& Image::channel(const std::string& name) const {
 // ---------------------------------------------------------------------------------------
 // EXR
 
-void write_exr(const fs::path& path, const std::vector<ExrPart>& parts) {
+namespace {
+struct CompressionEntry {
+  ExrCompression ours;
+  const char* name;
+  Imf::Compression imf;
+};
+constexpr CompressionEntry kCompressions[] = {
+    {ExrCompression::none, "none", Imf::NO_COMPRESSION},   {ExrCompression::rle, "rle", Imf::RLE_COMPRESSION},
+    {ExrCompression::zips, "zips", Imf::ZIPS_COMPRESSION}, {ExrCompression::zip, "zip", Imf::ZIP_COMPRESSION},
+    {ExrCompression::piz, "piz", Imf::PIZ_COMPRESSION},
+};
+const CompressionEntry& compression_entry(ExrCompression c) {
+  for (const CompressionEntry& e : kCompressions)
+    if (e.ours == c) return e;
+  return kCompressions[3];
+}
+}  // namespace
+
+ExrCompression exr_compression_from_name(const std::string& name, const std::string& what) {
+  for (const CompressionEntry& e : kCompressions)
+    if (name == e.name) return e.ours;
+  fail(what, "unknown EXR compression \"" + name + "\" (lossless ones: none, rle, zips, zip, piz)");
+}
+
+const char* exr_compression_name(ExrCompression c) { return compression_entry(c).name; }
+
+void set_exr_threads(int n) { Imf::setGlobalThreadCount(std::max(0, n)); }
+
+void write_exr(const fs::path& path, const std::vector<ExrPart>& parts, ExrCompression compression) {
   const std::string context = path.string();
   if (parts.empty()) fail(context, "no parts to write");
 
@@ -191,7 +220,7 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts) {
     Imf::Header header(display, data);
     header.setName(part.name);
     header.setType(Imf::SCANLINEIMAGE);
-    header.compression() = Imf::ZIP_COMPRESSION;
+    header.compression() = compression_entry(compression).imf;
     header.lineOrder() = Imf::INCREASING_Y;
     for (const std::string& name : part.image.names) header.channels().insert(name, Imf::Channel(Imf::FLOAT));
     for (const auto& [key, value] : part.attributes) {

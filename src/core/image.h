@@ -40,9 +40,22 @@ struct ExrPart {
   std::map<std::string, std::string> attributes;  // string attributes
 };
 
+// The lossless EXR compressions of OpenEXR 3.1 (output.compression): none, RLE, ZIPS (zlib per
+// scanline), ZIP (zlib per 16 scanlines), PIZ (wavelet + Huffman, per 32 scanlines). The lossy ones
+// (PXR24 for float, B44, DWAA, DWAB) are not offered: golden images are stored exactly as float32.
+enum class ExrCompression { none, rle, zips, zip, piz };
+inline constexpr ExrCompression kDefaultExrCompression = ExrCompression::zip;
+// "none", "rle", "zips", "zip", "piz"; another name throws naming `what` and the known names.
+ExrCompression exr_compression_from_name(const std::string& name, const std::string& what);
+const char* exr_compression_name(ExrCompression compression);
+// OpenEXR's own thread pool, which compresses the scanline blocks of a part in parallel (the bytes do
+// not depend on the thread count): n worker threads (0: compress in the calling thread).
+void set_exr_threads(int n);
+
 // Writes all parts to `path` via a temporary file in the same folder and a rename:
 // the file is whole or absent. Throws drrlab::Error naming the path.
-void write_exr(const std::filesystem::path& path, const std::vector<ExrPart>& parts);
+void write_exr(const std::filesystem::path& path, const std::vector<ExrPart>& parts,
+               ExrCompression compression = kDefaultExrCompression);
 // Reads every part (float channels as double). Throws naming the path.
 std::vector<ExrPart> read_exr(const std::filesystem::path& path);
 

@@ -326,6 +326,10 @@ void parse_output(const json& j, Scene& scene, const std::string& file) {
   Fields f(j, "output", file);
   scene.output_path = resolve_scene_path(scene.file, string(f.required("path"), file, "output.path"));
   if (scene.output_path.extension() != ".exr") f.error_at("path", "must end in .exr");
+  if (const json* c = f.optional("compression"))
+    scene.output_compression =
+        exr_compression_from_name(string(*c, file, "output.compression"), file + ": output.compression");
+  if (const json* p = f.optional("per_pose")) scene.output_per_pose = boolean(*p, file, "output.per_pose");
   if (const json* p = f.optional("preview")) {
     Fields pf(*p, "output.preview", file);
     PreviewSpec ps;

@@ -12,6 +12,10 @@
 //   output.preview              {"path": "a.png", "channel": "U", "window": [lo, hi]}
 //   attenuation.mu_air_per_mm   attenuation of air outside the volume (default 0, >= 0)
 //   volume.meshes[].shape       the built-in shapes of MeshShapeSpec (sphere, ellipsoid, cylinder, cup, box)
+//   output.compression          "none" (default), "rle", "zips", "zip", "piz": the EXR compression (lossless)
+//   output.per_pose             multi-pose scenes: true (default) one file per pose (a_0000.exr, ...), false
+//   one
+//                               multi-part file with a part "<imager>_<pose>" per imager and pose
 //   imagers[].distortion        the imager's distortion (core/imaging_model.h, seed eq. 6.1-6.5):
 //                               {"kappa", "center_px", "H"} inline, or the path of the MODEL.json that
 //                               `drrlab calib distortion` writes
@@ -24,6 +28,7 @@
 #include <string>
 #include <vector>
 
+#include "core/image.h"
 #include "core/imaging_model.h"
 #include "core/volume.h"
 
@@ -118,6 +123,10 @@ struct Scene {
   std::vector<Pose> poses;
   RenderSpec render;
   std::filesystem::path output_path;
+  // output.compression: "none" by default, by measurement (docs/datasets.md): on float32 DRRs zlib saves 4-7
+  // %, PIZ 2-16 %, and either costs more than rendering an exact image on 2 cores
+  ExrCompression output_compression = ExrCompression::none;
+  bool output_per_pose = true;  // output.per_pose
   std::optional<PreviewSpec> preview;
 };
 

@@ -73,8 +73,12 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
 
 }  // namespace drrlab
 
+#include <tbb/task_arena.h>
+
 #include <chrono>
+#include <cstdio>
 #include <fstream>
+#include <future>
 
 #include "drrlab/version.h"
 
@@ -124,12 +128,28 @@ void check_writable(const std::filesystem::path& path, const std::string& field)
 
 }  // namespace
 
-SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output, bool progress) {
+SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output, bool progress,
+                               std::array<int32_t, 2> shard) {
   SceneRenderReport report;
   const std::filesystem::path out_path = output.empty() ? scene.output_path : output;
   if (out_path.extension() != ".exr") fail(out_path.string(), "output must end in .exr");
   check_writable(out_path, "output.path");
   if (scene.preview) check_writable(scene.preview->path, "output.preview.path");
+
+  const bool one_file = !scene.output_per_pose && scene.poses.size() > 1;
+  size_t first_pose = 0, end_pose = scene.poses.size();
+  if (shard[1] > 0) {
+    DRRLAB_CHECK(shard[0] >= 0 && shard[0] < shard[1], "bad shard");
+    if (one_file)
+      fail(scene.file.string(),
+           "output.per_pose: false writes one file of every pose, which --shard cannot split; "
+           "set output.per_pose to true");
+    const auto edge = [&](int64_t i) {
+      return static_cast<size_t>(static_cast<int64_t>(scene.poses.size()) * i / shard[1]);
+    };
+    first_pose = edge(shard[0]);
+    end_pose = edge(shard[0] + 1);
+  }
 
   const auto t_prepare = std::chrono::steady_clock::now();
   const SceneData data = load_scene_data(scene);
@@ -142,20 +162,50 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   int64_t total_pixels = 0;
   for (const auto& im : scene.imagers) total_pixels += static_cast<int64_t>(im.cols) * im.rows;
   ProgressReporter bar("render " + scene.render.method,
-                       total_pixels * static_cast<int64_t>(scene.poses.size()), progress);
+                       total_pixels * static_cast<int64_t>(end_pose - first_pose), progress);
   request.progress = &bar;
   RenderStats stats;
   const std::string scene_text = scene.json.dump();
-  for (size_t p = 0; p < scene.poses.size(); ++p) {
-    std::vector<ExrPart> parts;
+  // OpenEXR compresses a part's scanline blocks on its own threads, as many as TBB may use (none without
+  // compression: handing uncompressed blocks to threads only adds wake-ups).
+  set_exr_threads(scene.output_compression == ExrCompression::none ? 0
+                                                                   : tbb::this_task_arena::max_concurrency());
+  // Two sets of images: pose p renders into set p % 2 while the file of pose p - 1 is written from the
+  // other (the writes stay in pose order, so the files and their bytes are those of a serial run). A set's
+  // images are reused from pose to pose (Renderer::render_into), so the loop allocates nothing.
+  std::vector<ExrPart> sets[2], all;
+  auto write_pose = [&](size_t p, const std::vector<ExrPart>& parts) {
+    write_exr(output_path_for_pose(out_path, p, scene.poses.size()), parts, scene.output_compression);
+    if (scene.preview) {
+      const Image& img = parts.front().image;
+      write_png_preview(output_path_for_pose(scene.preview->path, p, scene.poses.size()),
+                        img.channel(scene.preview->channel), img.width, img.height, scene.preview->window);
+    }
+  };
+  std::future<void> writing;  // after what it uses: its destructor waits for the write
+  const auto t_loop = std::chrono::steady_clock::now();
+  for (size_t p = first_pose; p < end_pose; ++p) {
+    std::vector<ExrPart>& parts = sets[p % 2];
+    parts.resize(scene.imagers.size());
     const auto t_render = std::chrono::steady_clock::now();
-    for (const auto& imager : scene.imagers) {
-      ExrPart part;
-      part.name = imager.name;
-      const int64_t saturated_before = stats.saturated_pixels;
-      part.image = renderer->render(imager, scene.poses[p], request, &stats);
+    for (size_t k = 0; k < scene.imagers.size(); ++k) {
+      const Imager& imager = scene.imagers[k];
+      ExrPart& part = parts[k];
+      if (one_file) {
+        char suffix[32];
+        std::snprintf(suffix, sizeof suffix, "_%04zu", p);
+        part.name = imager.name + suffix;
+      } else {
+        part.name = imager.name;
+      }
+      part.attributes.clear();
+      const int64_t saturated_before = stats.saturated_pixels, flagged_before = stats.flagged_mesh_rays;
+      renderer->render_into(imager, scene.poses[p], request, part.image, &stats);
       if (const int64_t saturated = stats.saturated_pixels - saturated_before; saturated > 0)
         part.attributes["drrlab.saturated_pixels"] = std::to_string(saturated);
+      // Rays whose hit sequence with a mesh was odd or inconsistent (the compositor warned, naming the mesh).
+      if (const int64_t flagged = stats.flagged_mesh_rays - flagged_before; flagged > 0)
+        part.attributes["drrlab.flagged_mesh_rays"] = std::to_string(flagged);
       if (air) add_air_attenuation(part.image, imager, scene.mu_air_per_mm, !scene.render.wants("L"));
       if (scene.render.wants("fluence"))
         add_fluence_channel(part.image, imager, scene.render.fluence_f0, scene.render.fluence_r0_mm);
@@ -171,20 +221,32 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
       part.attributes["drrlab.pose"] = scene.poses[p].to_string();
       part.attributes["drrlab.version"] = kVersion;
       part.attributes["drrlab.method"] = scene.render.method;
-      parts.push_back(std::move(part));
     }
     report.render_seconds += seconds_since(t_render);
-    const auto path = output_path_for_pose(out_path, p, scene.poses.size());
-    write_exr(path, parts);
-    report.written.push_back(path);
+    if (one_file) {
+      for (ExrPart& part : parts) all.push_back(std::move(part));
+      parts.clear();
+      continue;
+    }
+    if (writing.valid()) writing.get();  // the file of pose p - 1 (rethrows its error)
+    writing = std::async(std::launch::async, [&write_pose, &parts, p] { write_pose(p, parts); });
+    report.written.push_back(output_path_for_pose(out_path, p, scene.poses.size()));
+    if (scene.preview)
+      report.written.push_back(output_path_for_pose(scene.preview->path, p, scene.poses.size()));
+  }
+  if (writing.valid()) writing.get();
+  if (one_file) {
+    write_exr(out_path, all, scene.output_compression);
+    report.written.push_back(out_path);
     if (scene.preview) {
-      const auto png = output_path_for_pose(scene.preview->path, p, scene.poses.size());
-      const Image& img = parts.front().image;
-      write_png_preview(png, img.channel(scene.preview->channel), img.width, img.height,
+      const Image& img = all.front().image;
+      write_png_preview(scene.preview->path, img.channel(scene.preview->channel), img.width, img.height,
                         scene.preview->window);
-      report.written.push_back(png);
+      report.written.push_back(scene.preview->path);
     }
   }
+  report.images = static_cast<int64_t>((end_pose - first_pose) * scene.imagers.size());
+  report.loop_seconds = seconds_since(t_loop);
   bar.done();
   report.rays = stats.rays;
   report.saturated_pixels = stats.saturated_pixels;

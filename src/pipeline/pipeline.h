@@ -2,6 +2,8 @@
 // RendererRegistry), render every pose for every imager and write the files.
 #pragma once
 
+#include <array>
+#include <cstdint>
 #include <memory>
 #include <optional>
 
@@ -39,6 +41,10 @@ void add_air_attenuation(Image& image, const Imager& imager, double mu_air_per_m
 struct SceneRenderReport {
   std::vector<std::filesystem::path> written;  // EXR files (then previews)
   double prepare_seconds = 0, render_seconds = 0;
+  // Images rendered (poses x imagers) and the wall time of the render-and-write loop (writing overlaps
+  // rendering), for images per second.
+  int64_t images = 0;
+  double loop_seconds = 0;
   int64_t rays = 0, voxel_steps = 0;
   // Pixels whose fixed-point accumulator reached its ceiling (RenderStats::saturated_pixels): their
   // values may be clipped. Each EXR part with any names its count in drrlab.saturated_pixels.
@@ -46,10 +52,15 @@ struct SceneRenderReport {
 };
 
 // The whole `drrlab drr` pipeline: load, prepare, render every pose for every imager,
-// write one EXR per pose (one part per imager, scene/pose/version attributes) and the
-// optional PNG preview, each file atomically. `output` overrides scene.output_path.
-// Writability of the output folder is checked before any rendering.
+// write one EXR per pose (one part per imager, scene/pose/version attributes; or, with
+// output.per_pose false, one multi-part file of parts "<imager>_<pose>") and the optional PNG
+// preview, each file atomically, compressed by output.compression. The file of pose p is written
+// while pose p + 1 renders (one writer, in pose order: the same bytes as a serial run). `output` overrides
+// scene.output_path. Writability of the output folder is checked before any rendering. shard = {I, N} with N
+// > 0 renders only the poses [P I / N, P (I + 1) / N) of the P poses (the split of `transgraph build
+// --shard`), each into the file the whole run would write (a_0007.exr): the shards' files together are the
+// single run's, byte for byte. Needs output.per_pose.
 SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output = {},
-                               bool progress = true);
+                               bool progress = true, std::array<int32_t, 2> shard = {0, 0});
 
 }  // namespace drrlab
