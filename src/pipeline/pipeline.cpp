@@ -77,6 +77,7 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
 
 #include <chrono>
 #include <cstdio>
+#include <deque>
 #include <fstream>
 #include <future>
 
@@ -170,10 +171,12 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   // compression: handing uncompressed blocks to threads only adds wake-ups).
   set_exr_threads(scene.output_compression == ExrCompression::none ? 0
                                                                    : tbb::this_task_arena::max_concurrency());
-  // Two sets of images: pose p renders into set p % 2 while the file of pose p - 1 is written from the
-  // other (the writes stay in pose order, so the files and their bytes are those of a serial run). A set's
+  // kSets sets of images: pose p renders into set p % kSets while the files of up to kSets - 1 earlier
+  // poses are written from the others, each by its own writer (so that one file's fsync does not hold up
+  // the next). Each file's bytes depend only on its pose, so they are those of a serial run. A set's
   // images are reused from pose to pose (Renderer::render_into), so the loop allocates nothing.
-  std::vector<ExrPart> sets[2], all;
+  constexpr size_t kSets = 4;
+  std::vector<ExrPart> sets[kSets], all;
   auto write_pose = [&](size_t p, const std::vector<ExrPart>& parts) {
     write_exr(output_path_for_pose(out_path, p, scene.poses.size()), parts, scene.output_compression);
     if (scene.preview) {
@@ -182,10 +185,14 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
                         img.channel(scene.preview->channel), img.width, img.height, scene.preview->window);
     }
   };
-  std::future<void> writing;  // after what it uses: its destructor waits for the write
+  std::deque<std::future<void>> writing;  // in pose order; after what it uses: each destructor waits
   const auto t_loop = std::chrono::steady_clock::now();
   for (size_t p = first_pose; p < end_pose; ++p) {
-    std::vector<ExrPart>& parts = sets[p % 2];
+    if (writing.size() == kSets) {  // the write of pose p - kSets, whose set pose p renders into
+      writing.front().get();        // (rethrows its error)
+      writing.pop_front();
+    }
+    std::vector<ExrPart>& parts = sets[p % kSets];
     parts.resize(scene.imagers.size());
     const auto t_render = std::chrono::steady_clock::now();
     for (size_t k = 0; k < scene.imagers.size(); ++k) {
@@ -228,13 +235,12 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
       parts.clear();
       continue;
     }
-    if (writing.valid()) writing.get();  // the file of pose p - 1 (rethrows its error)
-    writing = std::async(std::launch::async, [&write_pose, &parts, p] { write_pose(p, parts); });
+    writing.push_back(std::async(std::launch::async, [&write_pose, &parts, p] { write_pose(p, parts); }));
     report.written.push_back(output_path_for_pose(out_path, p, scene.poses.size()));
     if (scene.preview)
       report.written.push_back(output_path_for_pose(scene.preview->path, p, scene.poses.size()));
   }
-  if (writing.valid()) writing.get();
+  for (auto& w : writing) w.get();  // in pose order: the first error is the earliest pose's
   if (one_file) {
     write_exr(out_path, all, scene.output_compression);
     report.written.push_back(out_path);

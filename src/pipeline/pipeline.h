@@ -54,8 +54,9 @@ struct SceneRenderReport {
 // The whole `drrlab drr` pipeline: load, prepare, render every pose for every imager,
 // write one EXR per pose (one part per imager, scene/pose/version attributes; or, with
 // output.per_pose false, one multi-part file of parts "<imager>_<pose>") and the optional PNG
-// preview, each file atomically, compressed by output.compression. The file of pose p is written
-// while pose p + 1 renders (one writer, in pose order: the same bytes as a serial run). `output` overrides
+// preview, each file atomically, compressed by output.compression. The files of up to 3 poses are
+// written while the next pose renders (a writer each; a file's bytes depend only on its pose, so they are
+// those of a serial run). `output` overrides
 // scene.output_path. Writability of the output folder is checked before any rendering. shard = {I, N} with N
 // > 0 renders only the poses [P I / N, P (I + 1) / N) of the P poses (the split of `transgraph build
 // --shard`), each into the file the whole run would write (a_0007.exr): the shards' files together are the
