@@ -129,15 +129,25 @@ void trace_meshes(const std::vector<SceneMesh>& meshes, const Vec3& a_ct, const 
     if (!want_intervals) continue;
     // Intervals from the walked hits: entry .. exit, [0 .. first exit] when the source is inside.
     const TriangleMesh& mesh = m.chords->mesh();
-    auto hit_dt = [&](const ChordHit& h, size_t k) {
-      if (!(h.t < 1.0)) return 0.0;  // clipped at the pixel: that end does not move in t
+    // A hit's plane, once per hit for every parameter (nd == 0: the end does not move in t, as when the
+    // hit is clipped at the pixel, or the plane contains the ray).
+    struct HitPlane {
+      Vec3 n = Vec3::Zero();
+      double nd = 0.0;
+    };
+    auto hit_plane = [&](const ChordHit& h) {
+      HitPlane p;
+      if (!(h.t < 1.0)) return p;  // clipped at the pixel
       const auto& tri = mesh.triangles[static_cast<size_t>(h.triangle)];
       const Vec3& v0 = mesh.vertices_mm[static_cast<size_t>(tri[0])];
-      const Vec3 n = (mesh.vertices_mm[static_cast<size_t>(tri[1])] - v0)
-                         .cross(mesh.vertices_mm[static_cast<size_t>(tri[2])] - v0);
-      const double nd = n.dot(d);
-      if (nd == 0.0) return 0.0;
-      return -n.dot(da_ct[k] + h.t * (db_ct[k] - da_ct[k])) / nd;
+      p.n = (mesh.vertices_mm[static_cast<size_t>(tri[1])] - v0)
+                .cross(mesh.vertices_mm[static_cast<size_t>(tri[2])] - v0);
+      p.nd = p.n.dot(d);
+      return p;
+    };
+    auto hit_dt = [&](const HitPlane& p, double t, size_t k) {
+      if (p.nd == 0.0) return 0.0;
+      return -p.n.dot(da_ct[k] + t * (db_ct[k] - da_ct[k])) / p.nd;
     };
     bool inside = chord.starts_inside;
     const ChordHit* entry = nullptr;  // null with inside: the interval starts at the source
@@ -152,8 +162,10 @@ void trace_meshes(const std::vector<SceneMesh>& meshes, const Vec3& a_ct, const 
       const double t0 = entry ? std::min(entry->t, 1.0) : 0.0, t1 = std::min(h.t, 1.0);
       if (t1 > t0) {
         scratch.intervals.emplace_back(t0, t1);
+        const HitPlane exit_plane = parameters ? hit_plane(h) : HitPlane{};
+        const HitPlane entry_plane = parameters && entry ? hit_plane(*entry) : HitPlane{};
         for (size_t k = 0; k < parameters; ++k) {
-          const double dt1 = hit_dt(h, k), dt0 = entry ? hit_dt(*entry, k) : 0.0;
+          const double dt1 = hit_dt(exit_plane, h.t, k), dt0 = entry ? hit_dt(entry_plane, entry->t, k) : 0.0;
           const double dlength = length > 0 ? d.dot(db_ct[k] - da_ct[k]) / length : 0.0;
           out.dU[k] += m.mu_per_mm * (length * (dt1 - dt0) + dlength * (t1 - t0));
         }
