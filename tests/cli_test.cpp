@@ -369,6 +369,37 @@ TEST(CliOutput, ShardsWriteExactlyTheFilesOfTheWholeRun) {
   for (const std::string& f : single) EXPECT_EQ(file_bytes(dir / "shards" / f), bytes[f]) << f;
 }
 
+// At the sizes users write: 4 poses x 2 imagers of 1024^2 with U and L, 64 MB in one multi-part file (and
+// the same again as per-pose files, written by the overlapping writers), read back equal.
+TEST(CliOutputLarge, TensOfMegabytesInOneMultiPartFileAndPerPoseFiles) {
+  const auto dir = test::scratch_dir();
+  json j = multi_pose_scene(dir / "big.exr", 4);
+  for (auto& im : j["imagers"]) {
+    im["detector"]["pixels"] = {1024, 1024};
+    im["detector"]["spacing"] = {0.07, 0.07};
+  }
+  j["render"]["channels"] = {"U", "L"};
+  j["output"]["per_pose"] = false;
+  ASSERT_EQ(run_cli("drr " + write_scene(dir, j, "one.json").string() + " --quiet").exit_code, 0);
+  j["output"]["per_pose"] = true;
+  ASSERT_EQ(run_cli("drr " + write_scene(dir, j, "each.json").string() + " --quiet").exit_code, 0);
+  EXPECT_GT(fs::file_size(dir / "big.exr"), 60u << 20);
+  const auto all = read_exr(dir / "big.exr");
+  ASSERT_EQ(all.size(), 8u);
+  for (int p = 0; p < 4; ++p) {
+    char name[32];
+    std::snprintf(name, sizeof name, "big_%04d.exr", p);
+    const auto parts = read_exr(dir / name);
+    ASSERT_EQ(parts.size(), 2u);
+    for (size_t k = 0; k < 2; ++k) {
+      EXPECT_EQ(all[2 * p + k].image.channels, parts[k].image.channels) << name;
+      double peak = 0;
+      for (double u : parts[k].image.channel("U")) peak = std::max(peak, u);
+      EXPECT_GT(peak, 0.1) << name;  // the phantom is in the view
+    }
+  }
+}
+
 TEST(CliOutputBadArg, CompressionAndShardErrors) {
   const auto dir = test::scratch_dir();
   json j = multi_pose_scene(dir / "a.exr", 2);
