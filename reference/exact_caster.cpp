@@ -1,8 +1,13 @@
 #include "reference/exact_caster.h"
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
+#include <string>
 
 #include "core/error.h"
 #include "core/numerics.h"
@@ -19,24 +24,74 @@ namespace drrlab {
 #if DRRLAB_EXACT_AVX512
 namespace {
 bool cpu_has_avx512();
-}
+bool cpu_has_avx2();
+}  // namespace
 #endif
 
 ExactCaster::ExactCaster(const Volume& mu) : mu_(mu) {
   DRRLAB_CHECK(mu.voxel_count() > 0 && static_cast<int64_t>(mu.data.size()) == mu.voxel_count(),
                "volume data does not match its dims");
   T_grid_ct_ = Eigen::Translation3d(0.5, 0.5, 0.5) * mu.T_ijk_ct();
-  set_simd(true);
+  set_path(default_path());
+  const std::string skip = std::getenv("DRRLAB_EXACT_SKIP") ? std::getenv("DRRLAB_EXACT_SKIP") : "auto";
+  if (skip == "1") {
+    set_skip_empty(true);
+  } else if (skip == "auto" || skip.empty()) {
+    build_bricks();
+    skip_ = empty_brick_fraction() >= kAutoSkipFraction;
+  } else if (skip != "0") {
+    fail("DRRLAB_EXACT_SKIP", "expected 0, 1 or auto, got \"" + skip + "\"");
+  }
 }
 
-void ExactCaster::set_simd(bool enable) {
+const char* ExactCaster::path_name(Path p) {
+  switch (p) {
+    case Path::avx512:
+      return "avx512";
+    case Path::avx2:
+      return "avx2";
+    default:
+      return "scalar";
+  }
+}
+
+ExactCaster::Path ExactCaster::parse_path(const std::string& name, const std::string& field) {
+  for (Path p : {Path::scalar, Path::avx2, Path::avx512})
+    if (name == path_name(p)) return p;
+  fail(field, "unknown exact-caster path \"" + name + "\" (expected scalar, avx2 or avx512)");
+}
+
+bool ExactCaster::path_supported(Path p) {
+  switch (p) {
+    case Path::scalar:
+      return true;
 #if DRRLAB_EXACT_AVX512
-  // The packet path indexes voxels with int32.
-  simd_ = enable && mu_.voxel_count() <= std::numeric_limits<int32_t>::max() && cpu_has_avx512();
-#else
-  (void)enable;
-  simd_ = false;
+    case Path::avx2:
+      return cpu_has_avx2();
+    case Path::avx512:
+      return cpu_has_avx512();
 #endif
+    default:
+      return false;
+  }
+}
+
+ExactCaster::Path ExactCaster::default_path() {
+  if (const char* env = std::getenv("DRRLAB_EXACT_PATH"); env && *env) {
+    const Path p = parse_path(env, "DRRLAB_EXACT_PATH");
+    if (!path_supported(p))
+      fail("DRRLAB_EXACT_PATH", std::string("this CPU cannot run the ") + env + " path");
+    return p;
+  }
+  for (Path p : {Path::avx512, Path::avx2})
+    if (path_supported(p)) return p;
+  return Path::scalar;
+}
+
+void ExactCaster::set_path(Path p) {
+  if (!path_supported(p)) fail(path_name(p), "this CPU cannot run this exact-caster path");
+  // The packet paths index voxels with int32; larger volumes take the scalar path.
+  path_ = mu_.voxel_count() <= std::numeric_limits<int32_t>::max() ? p : Path::scalar;
 }
 
 Eigen::Affine3d ExactCaster::T_grid_w(const Pose& pose) const { return T_grid_ct_ * pose.T_ct_w(); }
@@ -152,6 +207,7 @@ struct RaySetup {
   Walk w;
   double T = 0.0;
   int major = 0;
+  double e[3], d[3], inv_d[3];  // entry point, direction and 1 / d (0 where d = 0), grid frame
 };
 
 // Clips the segment a_g -> b_g (grid frame) to the volume box and prepares its traversal;
@@ -250,6 +306,11 @@ bool setup_ray(const int64_t n[3], const Eigen::Vector3d& a_g, const Eigen::Vect
     w.count[a] = c;
   }
   w.lin = idx[0] + n[0] * (idx[1] + n[1] * idx[2]);
+  for (int a = 0; a < 3; ++a) {
+    ray->e[a] = e[a];
+    ray->d[a] = d[a];
+    ray->inv_d[a] = inv_d[a];
+  }
   const double ad[3] = {std::abs(d[0]), std::abs(d[1]), std::abs(d[2])};
   ray->major = ad[0] >= ad[1] && ad[0] >= ad[2] ? 0 : (ad[1] >= ad[2] ? 1 : 2);
   ray->T = T;
@@ -272,19 +333,37 @@ bool setup_ray(const int64_t n[3], const Eigen::Vector3d& a_g, const Eigen::Vect
 // operations in the same order for eight rays at once (this file is compiled with
 // -ffp-contract=off), so a pixel's value does not depend on which path computed it.
 // ---------------------------------------------------------------------------------
+// The slabs a traversal runs: m0 .. m1 (inclusive; m1 = na for the whole ray, m1 < m0 for none),
+// with kb and kc the minor crossings of the slabs before m0 (see "Exact empty-space skipping").
+struct SlabRange {
+  double m0 = 0.0, m1 = -1.0, kb = 0.0, kc = 0.0;
+};
+
+inline SlabRange whole_ray(double na) { return SlabRange{0.0, na, 0.0, 0.0}; }
+
+// The end of slab q (q <= na) and the j-th crossing of a minor axis, as the slab traversal computes them.
+inline double slab_end(double q, double na, double fa, double da, double T) {
+  return q < na ? std::max(0.0, fa + q * da) : T;
+}
+inline double minor_crossing(double j, double f, double dt) {
+  return j == 0.0 ? std::max(0.0, f) : f + j * dt;
+}
+
 template <int A, int B, int C>
-double slab_traverse(const float* data, const Walk& w, double T, bool* bad) {
+double slab_traverse(const float* data, const Walk& w, double T, const SlabRange& g, bool* bad) {
   const double na = static_cast<double>(w.count[A]), nb = static_cast<double>(w.count[B]),
                nc = static_cast<double>(w.count[C]);
   const double fa = w.first[A], fb = w.first[B], fc = w.first[C];
   const double da = w.dt[A], db = w.dt[B], dc = w.dt[C];
   const int64_t la = w.dl[A], lb = w.dl[B], lc = w.dl[C];
-  int64_t lin = w.lin;
-  double tb = nb > 0.0 ? std::max(0.0, fb) : kInf;
-  double tc = nc > 0.0 ? std::max(0.0, fc) : kInf;
-  double kb = 0.0, kc = 0.0, s0 = 0.0;
+  double kb = g.kb, kc = g.kc;
+  int64_t lin =
+      w.lin + static_cast<int64_t>(g.m0) * la + static_cast<int64_t>(kb) * lb + static_cast<int64_t>(kc) * lc;
+  double tb = kb < nb ? minor_crossing(kb, fb, db) : kInf;
+  double tc = kc < nc ? minor_crossing(kc, fc, dc) : kInf;
+  double s0 = g.m0 > 0.0 ? std::max(0.0, fa + (g.m0 - 1.0) * da) : 0.0;
   double sum0 = 0.0, sum1 = 0.0, sum2 = 0.0;
-  for (double m = 0.0; m <= na; m += 1.0) {
+  for (double m = g.m0; m <= g.m1; m += 1.0) {
     const double s1 = m < na ? std::max(0.0, fa + m * da) : T;
     const bool hb = tb < s1, hc = tc < s1;
     const double x = hb ? tb : s1, y = hc ? tc : s1;
@@ -313,20 +392,20 @@ double slab_traverse(const float* data, const Walk& w, double T, bool* bad) {
   return (sum0 + sum1) + sum2;
 }
 
-// The line integral (in grid parameter units) of a set-up ray: the slab traversal, or the
-// general loop where the slab traversal does not apply.
-double traverse_ray(const float* data, const RaySetup& r, bool* general) {
+// The line integral (in grid parameter units) of a set-up ray over the slabs of `g`: the slab
+// traversal, or the general loop (over the whole ray) where the slab traversal does not apply.
+double traverse_ray(const float* data, const RaySetup& r, const SlabRange& g, bool* general) {
   bool bad = false;
   double sum;
   switch (r.major) {
     case 0:
-      sum = slab_traverse<0, 1, 2>(data, r.w, r.T, &bad);
+      sum = slab_traverse<0, 1, 2>(data, r.w, r.T, g, &bad);
       break;
     case 1:
-      sum = slab_traverse<1, 0, 2>(data, r.w, r.T, &bad);
+      sum = slab_traverse<1, 0, 2>(data, r.w, r.T, g, &bad);
       break;
     default:
-      sum = slab_traverse<2, 0, 1>(data, r.w, r.T, &bad);
+      sum = slab_traverse<2, 0, 1>(data, r.w, r.T, g, &bad);
       break;
   }
   if (!bad) return sum;
@@ -341,14 +420,200 @@ double traverse_ray(const float* data, const RaySetup& r, bool* general) {
   }
 }
 
+// ---------------------------------------------------------------------------------
+// Exact empty-space skipping.
+//
+// A voxel with mu = 0 adds exactly +0 to every sum of the slab traversal (sums start at +0 and
+// every segment length is >= 0), and every crossing is computed from its index, not accumulated:
+// starting the traversal at slab m0 with the state a full traversal would have there (m0 A
+// crossings, kb = #{j : crossing_B(j) < end of slab m0 - 1}, kc likewise, the linear index they
+// imply) and stopping it after slab m1 gives the same bits, as long as every voxel of the slabs left
+// out is 0 and none of them would have sent the ray to the general loop. The second holds for
+// every ray whose minor steps are longer than its major step by a margin (dt_B, dt_C > dt_A +
+// 2^-40: two crossings of one minor axis then cannot fall into one slab, whose length is dt_A up to
+// a few ulps of the parameter range [0, 1]); rays without that margin are not skipped.
+//
+// The first: bricks of kBrick^3 voxels are marked empty when every voxel of the brick grown by one
+// voxel on each side is 0 (NaN counts as not 0), and each brick stores its chessboard distance D
+// (in bricks, capped at 255) to the nearest brick that is not empty. From a point of the ray in a
+// brick b with D > 0, the ray is inside the empty box of bricks b - (D - 1) .. b + (D - 1) until it
+// leaves that box; walking such boxes from the entry forward gives t_in, from the exit backward
+// t_out. The traversal's voxel at a parameter is the geometric one up to the ~1e-16 rounding of
+// the crossings, hence at most one index away per axis, which the grown bricks cover. Slabs that
+// end before t_in and slabs that start after t_out are left out (strict comparisons: a zero-length
+// segment at t_in or t_out is kept).
+// ---------------------------------------------------------------------------------
+constexpr int kMaxWalk = 64;  // boxes per walk: a bound on the cost, not on correctness
+
+// The ray in its axis order A, B, C, as the slab traversal sees it.
+struct SlabRay {
+  double na, nb, nc, fa, fb, fc, da, db, dc, T;
+  double ad_a, ad_b, ad_c;  // |d| per axis, ~1 / dt (for estimates only)
+};
+
+// #{q in [0, na) : slab_end(q) < t} (strict) or <= t: an estimate, then exact by monotonicity.
+inline double count_slabs(const SlabRay& r, double t, bool strict) {
+  auto before = [&](double q) {
+    const double e = std::max(0.0, r.fa + q * r.da);
+    return strict ? e < t : e <= t;
+  };
+  double q = std::clamp(std::floor((t - r.fa) * r.ad_a) + 1.0, 0.0, r.na);
+  while (q > 0.0 && !before(q - 1.0)) q -= 1.0;
+  while (q < r.na && before(q)) q += 1.0;
+  return q;
+}
+// #{j in [0, n) : minor_crossing(j) < s}.
+inline double count_minor(double s, double n, double f, double dt, double ad) {
+  if (n <= 0.0) return 0.0;
+  double j = std::clamp(std::floor((s - f) * ad) + 1.0, 0.0, n);
+  while (j > 0.0 && !(minor_crossing(j - 1.0, f, dt) < s)) j -= 1.0;
+  while (j < n && minor_crossing(j, f, dt) < s) j += 1.0;
+  return j;
+}
+
+struct BrickField {
+  int64_t n[3];         // bricks per axis
+  const uint8_t* dist;  // chessboard distance to the nearest non-empty brick (0: not empty)
+};
+
+// The box walk from t (forward: towards T, else towards 0) until a brick that is not empty;
+// returns where it stopped (t_stop when it got there).
+double empty_walk(const BrickField& f, const double e[3], const double d[3], const double inv_d[3], double t,
+                  double t_stop, bool forward) {
+  constexpr double kInvBrick = 1.0 / ExactCaster::kBrick, kBrick = ExactCaster::kBrick;
+  for (int it = 0; it < kMaxWalk; ++it) {
+    int64_t b[3];
+    for (int a = 0; a < 3; ++a) {
+      const double q = (e[a] + t * d[a]) * kInvBrick;
+      const bool down = forward ? d[a] < 0.0 : d[a] > 0.0;  // moving towards lower indices
+      // The brick the ray enters from this point (on a face: the one it moves into).
+      const double fq = std::floor(q);
+      const double bq = down ? (fq == q ? q - 1.0 : fq) : fq;
+      b[a] = std::clamp<int64_t>(static_cast<int64_t>(std::clamp(bq, -1.0, static_cast<double>(f.n[a]))), 0,
+                                 f.n[a] - 1);
+    }
+    const uint8_t D = f.dist[b[0] + f.n[0] * (b[1] + f.n[1] * b[2])];
+    if (D == 0) return t;
+    double next = forward ? kInf : -kInf;
+    for (int a = 0; a < 3; ++a) {
+      if (d[a] == 0.0) continue;
+      const bool down = forward ? d[a] < 0.0 : d[a] > 0.0;
+      const double face = kBrick * static_cast<double>(down ? b[a] - (D - 1) : b[a] + D);
+      const double tt = (face - e[a]) * inv_d[a];
+      next = forward ? std::min(next, tt) : std::max(next, tt);
+    }
+    if (forward ? !(next > t) : !(next < t)) return t;  // no progress (a face rounded behind the point)
+    t = next;
+    if (forward ? t >= t_stop : t <= t_stop) return t_stop;
+  }
+  return t;
+}
+
+// The slabs of a ray that can hold a voxel with mu != 0 (whole_ray when the ray lacks the margin).
+SlabRange skip_range(const BrickField& f, const SlabRay& r, const double e[3], const double d[3],
+                     const double inv_d[3]) {
+  constexpr double kMargin = 0x1p-40;
+  if (!(r.ad_a > 0.0)) return whole_ray(r.na);  // a zero-length segment
+  if ((r.nb > 0.0 && !(r.db > r.da + kMargin)) || (r.nc > 0.0 && !(r.dc > r.da + kMargin)))
+    return whole_ray(r.na);
+  const double t_in = empty_walk(f, e, d, inv_d, 0.0, r.T, true);
+  SlabRange g;
+  if (t_in >= r.T) return g;  // every voxel of the ray is 0: no slab
+  const double t_out = empty_walk(f, e, d, inv_d, r.T, t_in, false);
+  g.m0 = count_slabs(r, t_in, true);
+  g.m1 = count_slabs(r, t_out, false);
+  if (g.m1 < g.m0) return SlabRange{};
+  if (g.m0 > 0.0) {
+    const double s0 = std::max(0.0, r.fa + (g.m0 - 1.0) * r.da);
+    g.kb = count_minor(s0, r.nb, r.fb, r.db, r.ad_b);
+    g.kc = count_minor(s0, r.nc, r.fc, r.dc, r.ad_c);
+  }
+  return g;
+}
+
+SlabRay slab_ray(const RaySetup& r) {
+  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
+  const int A = kAxes[r.major][0], B = kAxes[r.major][1], C = kAxes[r.major][2];
+  const Walk& w = r.w;
+  return SlabRay{static_cast<double>(w.count[A]),
+                 static_cast<double>(w.count[B]),
+                 static_cast<double>(w.count[C]),
+                 w.first[A],
+                 w.first[B],
+                 w.first[C],
+                 w.dt[A],
+                 w.dt[B],
+                 w.dt[C],
+                 r.T,
+                 std::abs(r.d[A]),
+                 std::abs(r.d[B]),
+                 std::abs(r.d[C])};
+}
+
 constexpr int kLanes = 8;
 
 // Eight rays with one major axis, structure of arrays. Unused lanes have na = -1 (no slab).
+// Each lane runs the slabs m0 .. m1 of its SlabRange (unused lanes: m1 = -1), from the linear index
+// `lin` of slab m0's first voxel. e, d, inv: the rays' entry points, directions and 1 / d (x, y, z).
 struct Packet {
   alignas(64) double fa[kLanes], fb[kLanes], fc[kLanes], da[kLanes], db[kLanes], dc[kLanes];
   alignas(64) double T[kLanes], na[kLanes], nb[kLanes], nc[kLanes];
+  alignas(64) double m0[kLanes], m1[kLanes], kb[kLanes], kc[kLanes];
+  alignas(64) double e[3][kLanes], d[3][kLanes], inv[3][kLanes];
   alignas(32) int32_t lin[kLanes], la[kLanes], lb[kLanes], lc[kLanes];
 };
+
+// Lane l of a packet as the slab traversal sees it.
+SlabRay lane_ray(const Packet& p, int l, int major) {
+  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
+  return SlabRay{p.na[l],
+                 p.nb[l],
+                 p.nc[l],
+                 p.fa[l],
+                 p.fb[l],
+                 p.fc[l],
+                 p.da[l],
+                 p.db[l],
+                 p.dc[l],
+                 p.T[l],
+                 std::abs(p.d[kAxes[major][0]][l]),
+                 std::abs(p.d[kAxes[major][1]][l]),
+                 std::abs(p.d[kAxes[major][2]][l])};
+}
+
+// Sets lane l's slab range (and moves its linear index to slab m0's first voxel).
+void set_lane_range(Packet& p, int l, const SlabRange& g) {
+  p.m0[l] = g.m0;
+  p.m1[l] = g.m1;
+  p.kb[l] = g.kb;
+  p.kc[l] = g.kc;
+  if (g.m1 >= g.m0)
+    p.lin[l] +=
+        static_cast<int32_t>(static_cast<int64_t>(g.m0) * p.la[l] + static_cast<int64_t>(g.kb) * p.lb[l] +
+                             static_cast<int64_t>(g.kc) * p.lc[l]);
+}
+
+// Empty-space skipping for the hit lanes of a packet.
+void skip_lanes(const BrickField& f, Packet& p, unsigned hit, int major) {
+  for (int l = 0; l < kLanes; ++l) {
+    if (!((hit >> l) & 1u)) continue;
+    const double e[3] = {p.e[0][l], p.e[1][l], p.e[2][l]}, d[3] = {p.d[0][l], p.d[1][l], p.d[2][l]},
+                 inv[3] = {p.inv[0][l], p.inv[1][l], p.inv[2][l]};
+    set_lane_range(p, l, skip_range(f, lane_ray(p, l, major), e, d, inv));
+  }
+}
+
+// An unused lane: no slab, index 0.
+void empty_lane(Packet& p, int l) {
+  p.fa[l] = p.fb[l] = p.fc[l] = p.da[l] = p.db[l] = p.dc[l] = p.T[l] = 0.0;
+  p.na[l] = -1.0;
+  p.nb[l] = p.nc[l] = 0.0;
+  p.m0[l] = 0.0;
+  p.m1[l] = -1.0;
+  p.kb[l] = p.kc[l] = 0.0;
+  for (int a = 0; a < 3; ++a) p.e[a][l] = p.d[a][l] = p.inv[a][l] = 0.0;
+  p.lin[l] = p.la[l] = p.lb[l] = p.lc[l] = 0;
+}
 
 #if DRRLAB_EXACT_AVX512
 // GCC 12's avx512fintrin.h trips -W(maybe-)uninitialized in _mm512_setzero_pd / _mm512_cvtps_pd.
@@ -369,15 +634,27 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
   const __m256i lb = _mm256_load_si256(reinterpret_cast<const __m256i*>(p.lb));
   const __m256i lc = _mm256_load_si256(reinterpret_cast<const __m256i*>(p.lc));
   __m256i lin = _mm256_load_si256(reinterpret_cast<const __m256i*>(p.lin));
-  __m512d tb = _mm512_mask_blend_pd(_mm512_cmp_pd_mask(nb, zero, _CMP_GT_OQ), inf, _mm512_max_pd(fb, zero));
-  __m512d tc = _mm512_mask_blend_pd(_mm512_cmp_pd_mask(nc, zero, _CMP_GT_OQ), inf, _mm512_max_pd(fc, zero));
-  __m512d kb = zero, kc = zero, s0 = zero, sum0 = zero, sum1 = zero, sum2 = zero;
-  double na_max = -1.0;
-  for (int l = 0; l < kLanes; ++l) na_max = std::max(na_max, p.na[l]);
+  const __m512d m0 = _mm512_load_pd(p.m0), m_last = _mm512_load_pd(p.m1);
+  __m512d kb = _mm512_load_pd(p.kb), kc = _mm512_load_pd(p.kc);
+  // minor_crossing(k) where k < n, else inf.
+  __m512d tb = _mm512_mask_blend_pd(
+      _mm512_cmp_pd_mask(kb, nb, _CMP_LT_OQ), inf,
+      _mm512_mask_blend_pd(_mm512_cmp_pd_mask(kb, zero, _CMP_EQ_OQ), _mm512_add_pd(fb, _mm512_mul_pd(kb, db)),
+                           _mm512_max_pd(fb, zero)));
+  __m512d tc = _mm512_mask_blend_pd(
+      _mm512_cmp_pd_mask(kc, nc, _CMP_LT_OQ), inf,
+      _mm512_mask_blend_pd(_mm512_cmp_pd_mask(kc, zero, _CMP_EQ_OQ), _mm512_add_pd(fc, _mm512_mul_pd(kc, dc)),
+                           _mm512_max_pd(fc, zero)));
+  __m512d s0 =
+      _mm512_mask_blend_pd(_mm512_cmp_pd_mask(m0, zero, _CMP_GT_OQ), zero,
+                           _mm512_max_pd(_mm512_add_pd(fa, _mm512_mul_pd(_mm512_sub_pd(m0, one), da)), zero));
+  __m512d sum0 = zero, sum1 = zero, sum2 = zero;
+  double it_max = -1.0;
+  for (int l = 0; l < kLanes; ++l) it_max = std::max(it_max, p.m1[l] - p.m0[l]);
   __mmask8 bad = 0;
-  for (double m = 0.0; m <= na_max; m += 1.0) {
-    const __m512d md = _mm512_set1_pd(m);
-    const __mmask8 act = _mm512_cmp_pd_mask(md, na, _CMP_LE_OQ);
+  for (double it = 0.0; it <= it_max; it += 1.0) {
+    const __m512d md = _mm512_add_pd(m0, _mm512_set1_pd(it));
+    const __mmask8 act = _mm512_cmp_pd_mask(md, m_last, _CMP_LE_OQ);
     const __mmask8 in_a = _mm512_cmp_pd_mask(md, na, _CMP_LT_OQ);
     const __m512d s1 =
         _mm512_mask_blend_pd(in_a, T, _mm512_max_pd(_mm512_add_pd(fa, _mm512_mul_pd(md, da)), zero));
@@ -422,6 +699,368 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) void slab_traverse_packet(c
   }
   _mm512_storeu_pd(sum_out, _mm512_add_pd(_mm512_add_pd(sum0, sum1), sum2));
   *bad_out = bad;
+}
+
+// slab_traverse_packet with AVX2 (no FMA: the same IEEE operations as slab_traverse, lane by lane):
+// the packet's eight lanes as two halves of four, interleaved. Linear indices are carried as
+// doubles (exact below 2^53). Lanes that are not active compute only finite values (no
+// floating-point exception), as their results are blended away.
+#define DRRLAB_AVX2 __attribute__((target("avx2"))) inline
+DRRLAB_AVX2 __m256d i32(const int32_t* v) {
+  return _mm256_cvtepi32_pd(_mm_load_si128(reinterpret_cast<const __m128i*>(v)));
+}
+DRRLAB_AVX2 __m256d sel(__m256d mask, __m256d if_false, __m256d if_true) {
+  return _mm256_blendv_pd(if_false, if_true, mask);
+}
+
+DRRLAB_AVX2 __m256d finite4(__m256d v) {
+  return _mm256_cmp_pd(_mm256_andnot_pd(_mm256_set1_pd(-0.0), v), _mm256_set1_pd(kInf), _CMP_LT_OQ);
+}
+DRRLAB_AVX2 __m256d lt(__m256d a, __m256d b) { return _mm256_cmp_pd(a, b, _CMP_LT_OQ); }
+DRRLAB_AVX2 __m256d land(__m256d a, __m256d b) { return _mm256_and_pd(a, b); }
+DRRLAB_AVX2 __m256d lnot(__m256d a) { return _mm256_xor_pd(a, _mm256_castsi256_pd(_mm256_set1_epi64x(-1))); }
+// floor, with -0 made +0 (as an integer converted to double).
+DRRLAB_AVX2 __m256d floor4(__m256d v) {
+  return _mm256_add_pd(_mm256_round_pd(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC), _mm256_setzero_pd());
+}
+// std::clamp(v, lo, hi) lane by lane.
+DRRLAB_AVX2 __m256d clamp4(__m256d v, __m256d lo, __m256d hi) {
+  return sel(lt(v, lo), sel(lt(hi, v), v, hi), lo);
+}
+
+// The state of four lanes of slab_traverse_packet_avx2.
+struct Lanes4 {
+  __m256d fa, fb, fc, da, db, dc, T, na, nb, nc, m0, m_last, la, lb, lc, lin, kb, kc, tb, tc, s0, sum0, sum1,
+      sum2;
+};
+
+// One slab of every lane of H halves. kAll: every lane is active and before its last slab (md < m_last
+// <= na), so the masks of the general step are all true and left out (the same operations on the lanes).
+template <bool kAll, int H>
+__attribute__((target("avx2"), always_inline)) inline void slab_step_avx2(const float* data, Lanes4* q,
+                                                                          double it, int* bad) {
+  const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0), inf = _mm256_set1_pd(kInf);
+  const __m256d itv = _mm256_set1_pd(it);
+  __m256d act[H], in_a[H], s1[H], hb[H], hc[H], mA[H], mB[H], vmid[H], vend[H];
+  alignas(16) int32_t i0[H][4], i1[H][4], i2[H][4];
+  int both = 0;
+  for (int h = 0; h < H; ++h) {
+    Lanes4& r = q[h];
+    const __m256d md = _mm256_add_pd(r.m0, itv);
+    const __m256d s1a = _mm256_max_pd(_mm256_add_pd(r.fa, _mm256_mul_pd(md, r.da)), zero);
+    if constexpr (kAll) {
+      s1[h] = s1a;
+      hb[h] = _mm256_cmp_pd(r.tb, s1[h], _CMP_LT_OQ);
+      hc[h] = _mm256_cmp_pd(r.tc, s1[h], _CMP_LT_OQ);
+    } else {
+      act[h] = _mm256_cmp_pd(md, r.m_last, _CMP_LE_OQ);
+      in_a[h] = _mm256_cmp_pd(md, r.na, _CMP_LT_OQ);
+      s1[h] = sel(in_a[h], r.T, s1a);
+      hb[h] = _mm256_and_pd(act[h], _mm256_cmp_pd(r.tb, s1[h], _CMP_LT_OQ));
+      hc[h] = _mm256_and_pd(act[h], _mm256_cmp_pd(r.tc, s1[h], _CMP_LT_OQ));
+    }
+    const __m256d x = sel(hb[h], s1[h], r.tb), y = sel(hc[h], s1[h], r.tc);
+    const __m256d bf = _mm256_cmp_pd(x, y, _CMP_LE_OQ);
+    mA[h] = sel(bf, y, x);
+    mB[h] = sel(bf, x, y);
+    const __m256d dB = _mm256_and_pd(hb[h], r.lb), dC = _mm256_and_pd(hc[h], r.lc);
+    vmid[h] = _mm256_add_pd(r.lin, sel(bf, dC, dB));
+    vend[h] = _mm256_add_pd(_mm256_add_pd(r.lin, dB), dC);
+    if constexpr (kAll) {
+      _mm_store_si128(reinterpret_cast<__m128i*>(i0[h]), _mm256_cvttpd_epi32(r.lin));
+      _mm_store_si128(reinterpret_cast<__m128i*>(i2[h]), _mm256_cvttpd_epi32(vend[h]));
+    } else {
+      _mm_store_si128(reinterpret_cast<__m128i*>(i0[h]), _mm256_cvttpd_epi32(_mm256_and_pd(act[h], r.lin)));
+      _mm_store_si128(reinterpret_cast<__m128i*>(i2[h]), _mm256_cvttpd_epi32(_mm256_and_pd(act[h], vend[h])));
+    }
+    both |= _mm256_movemask_pd(_mm256_and_pd(hb[h], hc[h]));
+  }
+  for (int h = 0; h < H; ++h) {
+    Lanes4& r = q[h];
+    const __m256d g0 =
+        _mm256_cvtps_pd(_mm_setr_ps(data[i0[h][0]], data[i0[h][1]], data[i0[h][2]], data[i0[h][3]]));
+    const __m256d g2 =
+        _mm256_cvtps_pd(_mm_setr_ps(data[i2[h][0]], data[i2[h][1]], data[i2[h][2]], data[i2[h][3]]));
+    __m256d g1 = g2;  // vend = lin without a crossing and vmid = vend without two: load only what differs
+    if (both) {
+      const __m256d v1 = kAll ? vmid[h] : _mm256_and_pd(act[h], vmid[h]);
+      _mm_store_si128(reinterpret_cast<__m128i*>(i1[h]), _mm256_cvttpd_epi32(v1));
+      g1 = _mm256_cvtps_pd(_mm_setr_ps(data[i1[h][0]], data[i1[h][1]], data[i1[h][2]], data[i1[h][3]]));
+    }
+    const __m256d t0 = _mm256_add_pd(r.sum0, _mm256_mul_pd(g0, _mm256_sub_pd(mA[h], r.s0)));
+    const __m256d t1 = _mm256_add_pd(r.sum1, _mm256_mul_pd(g1, _mm256_sub_pd(mB[h], mA[h])));
+    const __m256d t2 = _mm256_add_pd(r.sum2, _mm256_mul_pd(g2, _mm256_sub_pd(s1[h], mB[h])));
+    const __m256d next = _mm256_add_pd(vend[h], r.la);
+    if constexpr (kAll) {
+      r.sum0 = t0, r.sum1 = t1, r.sum2 = t2, r.lin = next;
+    } else {
+      r.sum0 = sel(act[h], r.sum0, t0), r.sum1 = sel(act[h], r.sum1, t1), r.sum2 = sel(act[h], r.sum2, t2);
+      r.lin = sel(in_a[h], r.lin, next);
+    }
+    r.kb = sel(hb[h], r.kb, _mm256_add_pd(r.kb, one));
+    r.kc = sel(hc[h], r.kc, _mm256_add_pd(r.kc, one));
+    const __m256d nb_next =
+        sel(_mm256_cmp_pd(r.kb, r.nb, _CMP_LT_OQ), inf, _mm256_add_pd(r.fb, _mm256_mul_pd(r.kb, r.db)));
+    const __m256d nc_next =
+        sel(_mm256_cmp_pd(r.kc, r.nc, _CMP_LT_OQ), inf, _mm256_add_pd(r.fc, _mm256_mul_pd(r.kc, r.dc)));
+    r.tb = sel(hb[h], r.tb, nb_next);
+    r.tc = sel(hc[h], r.tc, nc_next);
+    const __m256d late =
+        _mm256_or_pd(_mm256_cmp_pd(r.tb, s1[h], _CMP_LT_OQ), _mm256_cmp_pd(r.tc, s1[h], _CMP_LT_OQ));
+    *bad |= _mm256_movemask_pd(kAll ? late : _mm256_and_pd(act[h], late)) << (4 * h);
+    r.s0 = s1[h];
+  }
+}
+
+template <int H>
+__attribute__((target("avx2"))) void slab_traverse_lanes_avx2(const float* data, const Packet& p, int lane0,
+                                                              double* sum_out, unsigned* bad_out) {
+  const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0), inf = _mm256_set1_pd(kInf);
+  Lanes4 q[H];
+  for (int h = 0; h < H; ++h) {
+    const int o = lane0 + 4 * h;
+    Lanes4& r = q[h];
+    r.fa = _mm256_load_pd(p.fa + o), r.fb = _mm256_load_pd(p.fb + o), r.fc = _mm256_load_pd(p.fc + o);
+    r.da = _mm256_load_pd(p.da + o), r.db = _mm256_load_pd(p.db + o), r.dc = _mm256_load_pd(p.dc + o);
+    r.T = _mm256_load_pd(p.T + o), r.na = _mm256_load_pd(p.na + o), r.nb = _mm256_load_pd(p.nb + o);
+    r.nc = _mm256_load_pd(p.nc + o), r.m0 = _mm256_load_pd(p.m0 + o), r.m_last = _mm256_load_pd(p.m1 + o);
+    r.la = i32(p.la + o), r.lb = i32(p.lb + o), r.lc = i32(p.lc + o), r.lin = i32(p.lin + o);
+    r.kb = _mm256_load_pd(p.kb + o), r.kc = _mm256_load_pd(p.kc + o);
+    r.tb = sel(_mm256_cmp_pd(r.kb, r.nb, _CMP_LT_OQ), inf,
+               sel(_mm256_cmp_pd(r.kb, zero, _CMP_EQ_OQ), _mm256_add_pd(r.fb, _mm256_mul_pd(r.kb, r.db)),
+                   _mm256_max_pd(r.fb, zero)));
+    r.tc = sel(_mm256_cmp_pd(r.kc, r.nc, _CMP_LT_OQ), inf,
+               sel(_mm256_cmp_pd(r.kc, zero, _CMP_EQ_OQ), _mm256_add_pd(r.fc, _mm256_mul_pd(r.kc, r.dc)),
+                   _mm256_max_pd(r.fc, zero)));
+    r.s0 = sel(_mm256_cmp_pd(r.m0, zero, _CMP_GT_OQ), zero,
+               _mm256_max_pd(_mm256_add_pd(r.fa, _mm256_mul_pd(_mm256_sub_pd(r.m0, one), r.da)), zero));
+    r.sum0 = r.sum1 = r.sum2 = zero;
+  }
+  // Iterations it < it_all have every lane active and before its last slab (an unused lane: none).
+  double it_max = -1.0, it_all = kInf;
+  for (int l = lane0; l < lane0 + 4 * H; ++l) {
+    it_max = std::max(it_max, p.m1[l] - p.m0[l]);
+    it_all = std::min(it_all, p.m1[l] - p.m0[l]);
+  }
+  int bad = 0;
+  double it = 0.0;
+  for (; it < it_all; it += 1.0) slab_step_avx2<true, H>(data, q, it, &bad);
+  for (; it <= it_max; it += 1.0) slab_step_avx2<false, H>(data, q, it, &bad);
+  for (int h = 0; h < H; ++h)
+    _mm256_storeu_pd(sum_out + lane0 + 4 * h, _mm256_add_pd(_mm256_add_pd(q[h].sum0, q[h].sum1), q[h].sum2));
+  *bad_out |= static_cast<unsigned>(bad) << lane0;
+}
+
+// The two halves interleaved: the four-lane dependency chains overlap (faster than one half after the other).
+void slab_traverse_packet_avx2(const float* data, const Packet& p, double* sum_out, unsigned* bad_out) {
+  *bad_out = 0;
+  slab_traverse_lanes_avx2<2>(data, p, 0, sum_out, bad_out);
+}
+
+// setup_packet for four lanes (lane0 .. lane0 + 3 of the packet's rays) with AVX2 and the explicit
+// fused multiply-adds of the double-double entry point (std::fma in setup_ray; nothing is contracted:
+// -ffp-contract=off): the same IEEE operations as setup_ray, lane by lane. Masked AVX-512 operations
+// become selects, with 1 as the divisor of unused lanes and finite values everywhere, so no
+// floating-point exception is raised for lanes that are not used. Writes the per-axis results
+// (x, y, z) of the hit lanes to `ax` and their major axes to major[l]; returns the hit lanes (bit l).
+struct AxisLanes {
+  alignas(32) double first[3][kLanes], dt[3][kLanes], cnt[3][kLanes], dl[3][kLanes], lin[kLanes];
+};
+
+__attribute__((target("avx2,fma"))) unsigned setup_half_avx2(const int64_t n[3], const Eigen::Vector3d& a_g,
+                                                             const double* bx, const double* by,
+                                                             const double* bz, const double* len, int lane0,
+                                                             int count, Packet& p, AxisLanes& ax, int* major,
+                                                             double* steps, double* T_out) {
+  const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0), inf = _mm256_set1_pd(kInf);
+  const __m256d minus_one = _mm256_set1_pd(-1.0), sign = _mm256_set1_pd(-0.0);
+  const int used = std::clamp(count - lane0, 0, 4);
+  if (used == 0) return 0;
+  // Lanes l < used, with 0 in the others (no load past count).
+  alignas(32) double bv[3][4] = {}, lv[4] = {};
+  for (int l = 0; l < used; ++l) {
+    bv[0][l] = bx[lane0 + l];
+    bv[1][l] = by[lane0 + l];
+    bv[2][l] = bz[lane0 + l];
+    lv[l] = len[lane0 + l];
+  }
+  const __m256d lanes =
+      _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(used), _mm256_setr_epi64x(0, 1, 2, 3)));
+  const double ov[3] = {a_g.x(), a_g.y(), a_g.z()};
+  __m256d o[3], d[3];
+  const __m256d L = _mm256_load_pd(lv);
+  __m256d ok = land(lanes, finite4(L));
+  for (int a = 0; a < 3; ++a) {
+    o[a] = _mm256_set1_pd(ov[a]);
+    const __m256d b = _mm256_load_pd(bv[a]);
+    ok = land(ok, finite4(b));
+    d[a] = land(ok, _mm256_sub_pd(land(ok, b), o[a]));
+  }
+  for (int a = 0; a < 3; ++a) ok = land(ok, finite4(d[a]));
+  for (int a = 0; a < 3; ++a) d[a] = land(ok, d[a]);
+
+  // Clip to the box.
+  __m256d t0 = zero, t1 = one, ea = minus_one, inv[3], na[3], par[3];
+  for (int a = 0; a < 3; ++a) {
+    na[a] = _mm256_set1_pd(static_cast<double>(n[a]));
+    par[a] = _mm256_cmp_pd(d[a], zero, _CMP_EQ_OQ);
+    const bool inside = ov[a] >= 0.0 && ov[a] < static_cast<double>(n[a]);
+    if (!inside) ok = _mm256_andnot_pd(par[a], ok);
+    const __m256d up = lnot(par[a]);
+    inv[a] = land(up, _mm256_div_pd(one, sel(up, one, d[a])));
+    const __m256d ta = _mm256_mul_pd(_mm256_sub_pd(zero, o[a]), inv[a]);
+    const __m256d tb = _mm256_mul_pd(_mm256_sub_pd(na[a], o[a]), inv[a]);
+    const __m256d sw = _mm256_cmp_pd(ta, tb, _CMP_GT_OQ);
+    const __m256d lo = sel(sw, ta, tb), hi = sel(sw, tb, ta);
+    const __m256d g = land(up, _mm256_cmp_pd(lo, t0, _CMP_GT_OQ));
+    t0 = sel(g, t0, lo);
+    ea = sel(g, ea, _mm256_set1_pd(static_cast<double>(a)));
+    const __m256d m = land(up, lt(hi, t1));
+    t1 = sel(m, t1, hi);
+  }
+  ok = land(ok, lt(t0, t1));
+  if (_mm256_movemask_pd(ok) == 0) return 0;
+
+  // Entry point in double-double (as setup_ray).
+  const __m256d has_entry = land(ok, _mm256_cmp_pd(ea, zero, _CMP_GE_OQ));
+  __m256d is_e[3];
+  __m256d oE = o[0], dE = d[0], nE = na[0];
+  for (int a = 0; a < 3; ++a) {
+    is_e[a] = land(has_entry, _mm256_cmp_pd(ea, _mm256_set1_pd(static_cast<double>(a)), _CMP_EQ_OQ));
+    oE = sel(is_e[a], oE, o[a]);
+    dE = sel(is_e[a], dE, d[a]);
+    nE = sel(is_e[a], nE, na[a]);
+  }
+  const __m256d P = sel(_mm256_cmp_pd(dE, zero, _CMP_GT_OQ), nE, zero);
+  const __m256d neg_oE = _mm256_xor_pd(oE, sign);
+  const __m256d nh = _mm256_add_pd(P, neg_oE);
+  const __m256d nbb = _mm256_sub_pd(nh, P);
+  const __m256d nl = _mm256_add_pd(_mm256_sub_pd(P, _mm256_sub_pd(nh, nbb)), _mm256_sub_pd(neg_oE, nbb));
+  const __m256d dEs = sel(has_entry, one, dE);  // 1 in lanes without an entry face (then masked to 0)
+  const __m256d th = land(has_entry, _mm256_div_pd(nh, dEs));
+  const __m256d tl = land(has_entry, _mm256_div_pd(_mm256_add_pd(_mm256_fnmadd_pd(th, dE, nh), nl), dEs));
+  __m256d e[3];
+  for (int a = 0; a < 3; ++a) {
+    const __m256d ph = _mm256_mul_pd(th, d[a]);
+    const __m256d pl = _mm256_add_pd(_mm256_fmsub_pd(th, d[a], ph), _mm256_mul_pd(tl, d[a]));
+    const __m256d sh = _mm256_add_pd(o[a], ph);
+    const __m256d bb = _mm256_sub_pd(sh, o[a]);
+    const __m256d sl = _mm256_add_pd(_mm256_sub_pd(o[a], _mm256_sub_pd(sh, bb)), _mm256_sub_pd(ph, bb));
+    e[a] = sel(_mm256_andnot_pd(par[a], has_entry), o[a], _mm256_add_pd(sh, _mm256_add_pd(sl, pl)));
+    e[a] = sel(is_e[a], e[a], P);
+  }
+  __m256d T = _mm256_sub_pd(one, t0);
+  for (int a = 0; a < 3; ++a) {
+    const __m256d face = sel(_mm256_cmp_pd(d[a], zero, _CMP_GT_OQ), zero, na[a]);
+    const __m256d c = _mm256_mul_pd(_mm256_sub_pd(face, e[a]), inv[a]);
+    T = sel(_mm256_andnot_pd(par[a], lt(c, T)), T, c);
+  }
+  ok = land(ok, _mm256_cmp_pd(T, zero, _CMP_GT_OQ));
+  if (_mm256_movemask_pd(ok) == 0) return 0;
+
+  // Entry voxel, first crossings and counts (as setup_ray).
+  __m256d idx[3];
+  for (int a = 0; a < 3; ++a) {
+    const __m256d up = _mm256_andnot_pd(par[a], ok);
+    const __m256d pos = _mm256_cmp_pd(d[a], zero, _CMP_GT_OQ);
+    const __m256d hi1 = _mm256_add_pd(na[a], one), top = _mm256_sub_pd(na[a], one);
+    const __m256d i = clamp4(floor4(clamp4(e[a], minus_one, hi1)), zero, top);
+    idx[a] = sel(up, floor4(o[a]), i);
+    const __m256d first =
+        sel(up, inf, _mm256_mul_pd(_mm256_sub_pd(sel(pos, i, _mm256_add_pd(i, one)), e[a]), inv[a]));
+    const __m256d dt = land(up, _mm256_andnot_pd(sign, inv[a]));
+    const __m256d last =
+        clamp4(floor4(clamp4(_mm256_add_pd(e[a], _mm256_mul_pd(T, d[a])), minus_one, hi1)), zero, top);
+    const __m256d room = sel(pos, i, _mm256_sub_pd(top, i));
+    __m256d c = clamp4(sel(pos, _mm256_sub_pd(i, last), _mm256_sub_pd(last, i)), zero, room);
+    for (;;) {
+      const __m256d cm1 = _mm256_sub_pd(c, one);
+      const __m256d dec = land(land(up, _mm256_cmp_pd(c, zero, _CMP_GT_OQ)),
+                               lnot(lt(_mm256_add_pd(first, _mm256_mul_pd(cm1, dt)), T)));
+      if (_mm256_movemask_pd(dec) == 0) break;
+      c = sel(dec, c, cm1);
+    }
+    for (;;) {
+      const __m256d inc = land(land(up, lt(c, room)), lt(_mm256_add_pd(first, _mm256_mul_pd(c, dt)), T));
+      if (_mm256_movemask_pd(inc) == 0) break;
+      c = sel(inc, c, _mm256_add_pd(c, one));
+    }
+    const double stride = static_cast<double>(a == 0 ? 1 : (a == 1 ? n[0] : n[0] * n[1]));
+    _mm256_store_pd(ax.first[a] + lane0, first);
+    _mm256_store_pd(ax.dt[a] + lane0, dt);
+    _mm256_store_pd(ax.cnt[a] + lane0, land(up, c));
+    _mm256_store_pd(ax.dl[a] + lane0, land(up, sel(pos, _mm256_set1_pd(-stride), _mm256_set1_pd(stride))));
+    _mm256_store_pd(p.e[a] + lane0, e[a]);
+    _mm256_store_pd(p.d[a] + lane0, d[a]);
+    _mm256_store_pd(p.inv[a] + lane0, inv[a]);
+  }
+  const __m256d lin =
+      _mm256_add_pd(idx[0], _mm256_mul_pd(na[0], _mm256_add_pd(idx[1], _mm256_mul_pd(na[1], idx[2]))));
+  _mm256_store_pd(ax.lin + lane0, land(ok, lin));
+  _mm256_store_pd(T_out + lane0, T);
+  alignas(32) double cnt_sum[4];
+  _mm256_store_pd(cnt_sum, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_load_pd(ax.cnt[0] + lane0),
+                                                                     _mm256_load_pd(ax.cnt[1] + lane0)),
+                                                       _mm256_load_pd(ax.cnt[2] + lane0)),
+                                         one));
+  for (int l = 0; l < 4; ++l) steps[lane0 + l] = cnt_sum[l];
+
+  // Major axis per lane.
+  const __m256d ad0 = _mm256_andnot_pd(sign, d[0]), ad1 = _mm256_andnot_pd(sign, d[1]),
+                ad2 = _mm256_andnot_pd(sign, d[2]);
+  const int m0 =
+      _mm256_movemask_pd(land(_mm256_cmp_pd(ad0, ad1, _CMP_GE_OQ), _mm256_cmp_pd(ad0, ad2, _CMP_GE_OQ)));
+  const int m1 = ~m0 & _mm256_movemask_pd(_mm256_cmp_pd(ad1, ad2, _CMP_GE_OQ));
+  const int hit = _mm256_movemask_pd(ok);
+  for (int l = 0; l < 4; ++l) major[lane0 + l] = (m0 >> l) & 1 ? 0 : ((m1 >> l) & 1 ? 1 : 2);
+  return static_cast<unsigned>(hit) << lane0;
+}
+
+// setup_packet with AVX2: both halves, then the packet in the hit lanes' common axis order
+// (*major = -1 when they disagree).
+unsigned setup_packet_avx2(const int64_t n[3], const Eigen::Vector3d& a_g, const double* bx, const double* by,
+                           const double* bz, const double* len, int count, Packet& p, int* major,
+                           double* steps, double* T_out) {
+  *major = -1;
+  if (!(std::isfinite(a_g.x()) && std::isfinite(a_g.y()) && std::isfinite(a_g.z()))) return 0;
+  AxisLanes ax;
+  int majors[kLanes];
+  const unsigned hit = setup_half_avx2(n, a_g, bx, by, bz, len, 0, count, p, ax, majors, steps, T_out) |
+                       setup_half_avx2(n, a_g, bx, by, bz, len, 4, count, p, ax, majors, steps, T_out);
+  if (hit == 0) return 0;
+  int M = -1;
+  for (int l = 0; l < kLanes; ++l) {
+    if (!((hit >> l) & 1u)) continue;
+    if (M < 0) M = majors[l];
+    if (majors[l] != M) return hit;
+  }
+  *major = M;
+  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
+  const int A = kAxes[M][0], B = kAxes[M][1], C = kAxes[M][2];
+  for (int l = 0; l < kLanes; ++l) {
+    if (!((hit >> l) & 1u)) {
+      empty_lane(p, l);
+      continue;
+    }
+    p.fa[l] = ax.first[A][l];
+    p.fb[l] = ax.first[B][l];
+    p.fc[l] = ax.first[C][l];
+    p.da[l] = ax.dt[A][l];
+    p.db[l] = ax.dt[B][l];
+    p.dc[l] = ax.dt[C][l];
+    p.T[l] = T_out[l];
+    p.na[l] = ax.cnt[A][l];
+    p.nb[l] = ax.cnt[B][l];
+    p.nc[l] = ax.cnt[C][l];
+    p.m0[l] = 0.0;
+    p.m1[l] = p.na[l];
+    p.kb[l] = p.kc[l] = 0.0;
+    p.lin[l] = static_cast<int32_t>(ax.lin[l]);
+    p.la[l] = static_cast<int32_t>(ax.dl[A][l]);
+    p.lb[l] = static_cast<int32_t>(ax.dl[B][l]);
+    p.lc[l] = static_cast<int32_t>(ax.dl[C][l]);
+  }
+  return hit;
 }
 
 #define DRRLAB_AVX512 __attribute__((target("avx512f,avx512vl,avx512dq"))) inline
@@ -591,6 +1230,15 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) unsigned setup_packet(
   _mm512_store_pd(p.dc, dt[C]);
   _mm512_store_pd(p.T, _mm512_maskz_mov_pd(ok, T));
   _mm512_store_pd(p.na, _mm512_mask_blend_pd(ok, minus_one, cnt[A]));
+  _mm512_store_pd(p.m0, zero);
+  _mm512_store_pd(p.m1, _mm512_mask_blend_pd(ok, minus_one, cnt[A]));
+  _mm512_store_pd(p.kb, zero);
+  _mm512_store_pd(p.kc, zero);
+  for (int a = 0; a < 3; ++a) {
+    _mm512_store_pd(p.e[a], e[a]);
+    _mm512_store_pd(p.d[a], d[a]);
+    _mm512_store_pd(p.inv[a], inv[a]);
+  }
   _mm512_store_pd(p.nb, cnt[B]);
   _mm512_store_pd(p.nc, cnt[C]);
   _mm256_store_si256(reinterpret_cast<__m256i*>(p.lin), _mm512_maskz_cvtpd_epi32(ok, lin));
@@ -607,6 +1255,11 @@ bool cpu_has_avx512() {
   return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
          __builtin_cpu_supports("avx512dq");
 }
+
+bool cpu_has_avx2() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+}
 #endif
 
 }  // namespace
@@ -617,23 +1270,10 @@ RayIntegral ExactCaster::integrate_grid(const Eigen::Vector3d& a_g, const Eigen:
   const int64_t n[3] = {mu_.dims[0], mu_.dims[1], mu_.dims[2]};
   RaySetup r;
   if (!setup_ray(n, a_g, b_g, length_w_mm, &r)) return out;
-  if (simd_) {
-    out.U = traverse_ray(mu_.data.data(), r, &out.general) * length_w_mm;
-  } else {  // one ray at a time: the branchy general loop is the faster scalar code
-    out.general = true;
-    switch (r.major) {
-      case 0:
-        out.U = traverse<0, 1, 2>(mu_.data.data(), r.w, 0.0, r.T);
-        break;
-      case 1:
-        out.U = traverse<1, 0, 2>(mu_.data.data(), r.w, 0.0, r.T);
-        break;
-      default:
-        out.U = traverse<2, 0, 1>(mu_.data.data(), r.w, 0.0, r.T);
-        break;
-    }
-    out.U *= length_w_mm;
-  }
+  const SlabRange g = skip_ ? skip_range(BrickField{{bricks_[0], bricks_[1], bricks_[2]}, occupied_.data()},
+                                         slab_ray(r), r.e, r.d, r.inv_d)
+                            : whole_ray(static_cast<double>(r.w.count[r.major]));
+  out.U = traverse_ray(mu_.data.data(), r, g, &out.general) * length_w_mm;
   out.L_mm = r.T * length_w_mm;
   out.steps = r.w.count[0] + r.w.count[1] + r.w.count[2] + 1;
   return out;
@@ -647,30 +1287,46 @@ void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen:
   for (int l = 0; l < count; ++l) out[l] = RayIntegral{};
   if (count == 0) return;
 #if DRRLAB_EXACT_AVX512
-  if (simd_) {
-    alignas(64) double bx[kLanes], by[kLanes], bz[kLanes], len[kLanes], steps[kLanes], T[kLanes], sum[kLanes];
-    for (int l = 0; l < count; ++l) {
-      bx[l] = b_g[l].x();
-      by[l] = b_g[l].y();
-      bz[l] = b_g[l].z();
-      len[l] = length_w_mm[l];
-    }
+  if (path_ != Path::scalar) {
+    const BrickField field{{bricks_[0], bricks_[1], bricks_[2]}, occupied_.data()};
+    alignas(64) double steps[kLanes], T[kLanes], sum[kLanes];
     Packet p;
     int major = -1;
-    const unsigned hit = setup_packet(n, a_g, bx, by, bz, len, count, p, &major, steps, T);
+    unsigned hit = 0;
+    if (path_ == Path::avx512) {
+      alignas(64) double bx[kLanes], by[kLanes], bz[kLanes], len[kLanes];
+      for (int l = 0; l < count; ++l) {
+        bx[l] = b_g[l].x();
+        by[l] = b_g[l].y();
+        bz[l] = b_g[l].z();
+        len[l] = length_w_mm[l];
+      }
+      hit = setup_packet(n, a_g, bx, by, bz, len, count, p, &major, steps, T);
+    } else {
+      alignas(64) double bx[kLanes], by[kLanes], bz[kLanes], len[kLanes];
+      for (int l = 0; l < count; ++l) {
+        bx[l] = b_g[l].x();
+        by[l] = b_g[l].y();
+        bz[l] = b_g[l].z();
+        len[l] = length_w_mm[l];
+      }
+      hit = setup_packet_avx2(n, a_g, bx, by, bz, len, count, p, &major, steps, T);
+    }
     if (hit == 0) return;
     if (major >= 0) {
+      if (skip_) skip_lanes(field, p, hit, major);
       unsigned bad = 0;
-      slab_traverse_packet(data, p, sum, &bad);
+      if (path_ == Path::avx512)
+        slab_traverse_packet(data, p, sum, &bad);
+      else
+        slab_traverse_packet_avx2(data, p, sum, &bad);
       for (int l = 0; l < count; ++l) {
         if (!((hit >> l) & 1u)) continue;
-        double s = sum[l];
-        if ((bad >> l) & 1u) {  // the general loop, from the one-ray set-up (identical)
-          RaySetup r;
-          setup_ray(n, a_g, b_g[l], length_w_mm[l], &r);
-          s = traverse_ray(data, r, &out[l].general);
+        if ((bad >> l) & 1u) {  // the general loop, from the one-ray path (identical)
+          out[l] = integrate_grid(a_g, b_g[l], length_w_mm[l]);
+          continue;
         }
-        out[l].U = s * length_w_mm[l];
+        out[l].U = sum[l] * length_w_mm[l];
         out[l].L_mm = T[l] * length_w_mm[l];
         out[l].steps = static_cast<int64_t>(steps[l]);
       }
@@ -680,6 +1336,71 @@ void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen:
   }
 #endif
   for (int l = 0; l < count; ++l) out[l] = integrate_grid(a_g, b_g[l], length_w_mm[l]);
+}
+
+void ExactCaster::set_skip_empty(bool enable) {
+  if (enable) build_bricks();
+  skip_ = enable;
+}
+
+void ExactCaster::build_bricks() {
+  if (!occupied_.empty()) return;
+  // Bricks: kBrick^3 voxels, grown by one voxel on each side; empty when every voxel is 0.
+  const int64_t n[3] = {mu_.dims[0], mu_.dims[1], mu_.dims[2]};
+  for (int a = 0; a < 3; ++a) bricks_[a] = (n[a] + kBrick - 1) / kBrick;
+  const int64_t bx = bricks_[0], by = bricks_[1], bz = bricks_[2];
+  occupied_.assign(static_cast<size_t>(bx * by * bz), 0);
+  const float* data = mu_.data.data();
+  tbb::parallel_for(tbb::blocked_range<int64_t>(0, by * bz), [&](const tbb::blocked_range<int64_t>& range) {
+    for (int64_t row = range.begin(); row < range.end(); ++row) {
+      const int64_t j = row % by, k = row / by;
+      const int64_t y0 = std::max<int64_t>(0, j * kBrick - 1), y1 = std::min(n[1], (j + 1) * kBrick + 1);
+      const int64_t z0 = std::max<int64_t>(0, k * kBrick - 1), z1 = std::min(n[2], (k + 1) * kBrick + 1);
+      for (int64_t i = 0; i < bx; ++i) {
+        const int64_t x0 = std::max<int64_t>(0, i * kBrick - 1), x1 = std::min(n[0], (i + 1) * kBrick + 1);
+        bool any = false;
+        for (int64_t z = z0; z < z1 && !any; ++z)
+          for (int64_t y = y0; y < y1 && !any; ++y) {
+            const float* v = data + n[0] * (y + n[1] * z);
+            for (int64_t x = x0; x < x1; ++x) any |= !(v[x] == 0.0f);  // NaN is not 0
+          }
+        occupied_[static_cast<size_t>(i + bx * row)] = any ? 0 : 255;
+      }
+    }
+  });
+  // Chessboard distance to the nearest non-empty brick (0 for those), capped at 255: the two raster
+  // passes of the 26-neighbour chamfer, which is exact for this metric.
+  auto at = [&](int64_t i, int64_t j, int64_t k) -> uint8_t& {
+    return occupied_[static_cast<size_t>(i + bx * (j + by * k))];
+  };
+  for (int pass = 0; pass < 2; ++pass) {
+    const int64_t s = pass == 0 ? 1 : -1;
+    for (int64_t kk = 0; kk < bz; ++kk)
+      for (int64_t jj = 0; jj < by; ++jj)
+        for (int64_t ii = 0; ii < bx; ++ii) {
+          const int64_t i = pass == 0 ? ii : bx - 1 - ii, j = pass == 0 ? jj : by - 1 - jj,
+                        k = pass == 0 ? kk : bz - 1 - kk;
+          uint8_t& v = at(i, j, k);
+          if (v == 0) continue;
+          int best = v;
+          // The 13 neighbours that come before (i, j, k) in this pass's raster order.
+          for (int64_t dk = -1; dk <= 0; ++dk)
+            for (int64_t dj = -1; dj <= 1; ++dj)
+              for (int64_t di = -1; di <= 1; ++di) {
+                if (dk == 0 && (dj > 0 || (dj == 0 && di >= 0))) continue;
+                const int64_t ni = i + s * di, nj = j + s * dj, nk = k + s * dk;
+                if (ni < 0 || nj < 0 || nk < 0 || ni >= bx || nj >= by || nk >= bz) continue;
+                best = std::min(best, at(ni, nj, nk) + 1);
+              }
+          v = static_cast<uint8_t>(std::min(best, 255));
+        }
+  }
+}
+
+double ExactCaster::empty_brick_fraction() const {
+  if (occupied_.empty()) return 0.0;
+  const auto empty = std::count_if(occupied_.begin(), occupied_.end(), [](uint8_t v) { return v > 0; });
+  return static_cast<double>(empty) / static_cast<double>(occupied_.size());
 }
 
 void ExactCaster::render_into(const Imager& imager, const Pose& pose, const RenderRequest& request,

@@ -27,6 +27,10 @@
 #pragma once
 
 #include <Eigen/Geometry>
+#include <array>
+#include <cstdint>
+#include <string>
+#include <vector>
 
 #include "core/renderer.h"
 #include "core/volume.h"
@@ -61,19 +65,55 @@ class ExactCaster : public Renderer {
   static constexpr int kPacketSize = 8;
   void integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen::Vector3d* b_g,
                              const double* length_w_mm, int count, RayIntegral* out) const;
-  // Two traversals give the same integral up to the order of the sums (~1e-16 relative):
-  //   SIMD (default where the CPU has AVX-512F/VL/DQ and the volume has < 2^31 voxels): the
-  //     slab traversal, eight rays at a time (set-up and traversal), and its one-ray copy in
-  //     integrate_grid; a ray whose minor crossings tie into one slab takes the general loop;
-  //   scalar (set_simd(false), or no AVX-512): the general Amanatides-Woo loop for every ray.
-  // Within one caster every path gives identical bits.
-  void set_simd(bool enable);
-  bool simd() const { return simd_; }
+  // The code paths of render() and integrate_grid_packet, all giving the same bits as integrate_grid
+  // for every ray (the same IEEE operations in the same order; the file is compiled without FMA
+  // contraction):
+  //   avx512: eight rays at a time (set-up and traversal) with AVX-512F/VL/DQ;
+  //   avx2:   eight rays at a time as two interleaved AVX2 halves (x86-64 CPUs with AVX2 and FMA
+  //           but not AVX-512; the FMA is only the explicit error-free product of the set-up);
+  //   scalar: one ray at a time, integrate_grid itself (any CPU, AArch64 included).
+  // Each traverses slabs of the major axis; a ray whose minor crossings tie into one slab takes the
+  // general Amanatides-Woo loop on every path. A new caster takes default_path().
+  enum class Path { scalar, avx2, avx512 };
+  static const char* path_name(Path p);
+  // "scalar", "avx2", "avx512"; fails naming `field` for another name.
+  static Path parse_path(const std::string& name, const std::string& field);
+  // Whether this build and CPU can run `p` (the packet paths also need < 2^31 voxels).
+  static bool path_supported(Path p);
+  // The environment variable DRRLAB_EXACT_PATH when set (a name this CPU cannot run fails naming
+  // the variable), else the fastest path this CPU runs.
+  static Path default_path();
+  // Fails naming DRRLAB_EXACT_PATH / the path when this CPU (or this volume's size) cannot run it.
+  void set_path(Path p);
+  Path path() const { return path_; }
+  // Old switch: true = default_path(), false = scalar.
+  void set_simd(bool enable) { set_path(enable ? default_path() : Path::scalar); }
+  bool simd() const { return path_ != Path::scalar; }
+
+  // Exact empty-space skipping: voxels with mu == 0 add exactly +0 to every sum, and every crossing
+  // is computed from its index, so the leading and trailing runs of a ray through bricks of kBrick^3
+  // voxels that are all zero can be jumped over without changing a bit (exact_caster.cpp, "Exact
+  // empty-space skipping"). It costs two short walks per ray, so a new caster turns it on only when
+  // at least kAutoSkipFraction of the bricks are empty (measured: 1.12x faster on a voxelised phantom
+  // with 64 % empty bricks, 1.01x to 1.20x slower on the shared CTs, whose air is HU noise around
+  // -1000, hence mu > 0, and whose bricks are 0.5 % and 0 % empty). DRRLAB_EXACT_SKIP=0 or 1
+  // forces it off or on for new casters ("auto" or unset: the rule above); so does set_skip_empty.
+  // `steps` still counts every voxel a ray passes through.
+  static constexpr int kBrick = 8;
+  static constexpr double kAutoSkipFraction = 0.5;
+  void set_skip_empty(bool enable);
+  bool skip_empty() const { return skip_; }
+  // Share of the bricks that are empty (every voxel of the brick grown by one voxel is 0).
+  double empty_brick_fraction() const;
 
  private:
   const Volume& mu_;
   Eigen::Affine3d T_grid_ct_;
-  bool simd_ = false;
+  Path path_ = Path::scalar;
+  bool skip_ = false;
+  void build_bricks();
+  std::array<int64_t, 3> bricks_{};  // bricks per axis
+  std::vector<uint8_t> occupied_;  // per brick: chessboard distance (bricks, <= 255) to a brick with mu != 0
 };
 
 }  // namespace drrlab

@@ -2,11 +2,16 @@
 // the first issue (one-line error naming the file or field, non-zero exit, no output).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <limits>
 #include <map>
 #include <nlohmann/json.hpp>
+#include <set>
+#include <sstream>
+#include <string>
+#include <vector>
 
 #include "core/image.h"
 #include "core/volume.h"
@@ -588,6 +593,69 @@ TEST(CliWriteFailure, InfoReportsATruncatedTransgraph) {
   const auto good = run_cli("transgraph info --verify " + f.full.string());
   EXPECT_EQ(good.exit_code, 0) << good.output;
   EXPECT_NE(good.output.find("checksum verified"), std::string::npos) << good.output;
+}
+
+// `drrlab bench exact` on the shared CTs, tiny (16^2): a row for every other exact-caster path this CPU runs
+// and for the other skipping choice, the whole-process columns filled for ours (and for plastimatch where
+// it is installed), the scratch folder gone; a bad --paths is one line naming it, and nothing is written.
+TEST(CliBenchRealCt, ExactReportsPathsAndWholeProcessTimes) {
+  DRRLAB_REQUIRE_DATA(pelvis, "abdomen_pelvis_ct_3mm.nii.gz");
+  DRRLAB_REQUIRE_DATA(chest, "chest_ct_1p5mm.nii.gz");
+  const auto dir = test::scratch_dir();
+  const fs::path out = dir / "bench";
+  const auto r = run_cli("-q bench exact --data " + pelvis.parent_path().string() +
+                         " --sizes 16 --repeat 1 --whole-poses 2 --out " + out.string());
+  ASSERT_EQ(r.exit_code, 0) << r.output;
+  std::istringstream csv(test::read_text(out / "bench_exact.csv"));
+  std::string line;
+  std::getline(csv, line);
+  auto split = [](const std::string& text) {
+    std::vector<std::string> cells;
+    std::stringstream ss(text);
+    for (std::string cell; std::getline(ss, cell, ',');) cells.push_back(cell);
+    if (!text.empty() && text.back() == ',') cells.emplace_back();
+    return cells;
+  };
+  const std::vector<std::string> header = split(line);
+  const auto column = [&](const std::string& name) {
+    const auto it = std::find(header.begin(), header.end(), name);
+    EXPECT_NE(it, header.end()) << name;
+    return static_cast<size_t>(it - header.begin());
+  };
+  const size_t renderer = column("renderer"), whole = column("whole_process_per_image_s"),
+               t1 = column("whole_process_1_image_s");
+  column("whole_vs_in_process");
+  column("whole_speedup_vs_plastimatch");
+  std::set<std::string> rows;
+  int ours_whole = 0;
+  while (std::getline(csv, line)) {
+    const std::vector<std::string> cells = split(line);
+    ASSERT_GT(cells.size(), std::max(whole, t1)) << line;
+    rows.insert(cells[renderer]);
+    if (cells[renderer] == "ours") {
+      // At 16^2 the per-image difference (T(2) - T(1)) is within the noise of starting a process: a number,
+      // of either sign; T(1) itself is a time.
+      EXPECT_TRUE(std::isfinite(std::stod(cells[whole]))) << line;
+      EXPECT_GT(std::stod(cells[t1]), 0.0) << line;
+      ++ours_whole;
+    }
+  }
+  EXPECT_EQ(ours_whole, 2);  // both CTs
+  EXPECT_TRUE(rows.count("ours_skip") || rows.count("ours_no_skip"));
+  for (const char* path : {"scalar", "avx2", "avx512"})
+    if (rows.count(std::string("ours_") + path) == 0)
+      std::printf("[ bench ] no row for path %s (the default, or not run by this CPU)\n", path);
+  EXPECT_TRUE(rows.count("ours_scalar") || !rows.count("ours_avx2")) << "the scalar path runs everywhere";
+  for (const auto& e : fs::directory_iterator(out))
+    EXPECT_TRUE(e.is_regular_file()) << "left behind: " << e.path();
+
+  const fs::path bad = dir / "bad";
+  const auto b = run_cli("-q bench exact --data " + pelvis.parent_path().string() +
+                         " --sizes 16 --repeat 1 --paths avx9 --out " + bad.string());
+  EXPECT_NE(b.exit_code, 0);
+  EXPECT_EQ(std::count(b.output.begin(), b.output.end(), '\n'), 1) << b.output;
+  EXPECT_NE(b.output.find("--paths"), std::string::npos) << b.output;
+  EXPECT_FALSE(fs::exists(bad / "bench_exact.csv"));
 }
 
 }  // namespace

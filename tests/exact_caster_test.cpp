@@ -8,8 +8,11 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "core/error.h"
@@ -639,6 +642,280 @@ TEST(ExactCasterRealCt, PelvisMatchesFloat64SiddonTo1e6) {
 TEST(ExactCasterRealCt, ChestMatchesFloat64SiddonTo1e6) {
   DRRLAB_REQUIRE_DATA(path, "chest_ct_1p5mm.nii.gz");
   check_real_ct(path);
+}
+
+// ---------------------------------------------------------------------------------
+// Code paths and exact empty-space skipping: every path this CPU runs (avx512, avx2, scalar),
+// with skipping on and off, gives the bits of the one-ray scalar path without skipping: U, L,
+// steps and the general-loop flag, ray by ray and pixel by pixel. Stiff cases: rays in brick
+// faces and through brick corners, axis-parallel rays in air, 45-degree rays (no skipping margin:
+// the general loop), sources and pixels inside air, rays wholly in air (U = +0), NaN voxels.
+// ---------------------------------------------------------------------------------
+
+std::vector<ExactCaster::Path> supported_paths() {
+  std::vector<ExactCaster::Path> paths;
+  for (ExactCaster::Path p : {ExactCaster::Path::scalar, ExactCaster::Path::avx2, ExactCaster::Path::avx512})
+    if (ExactCaster::path_supported(p)) paths.push_back(p);
+  return paths;
+}
+
+// A volume with air: mu = 0 outside an off-centre ellipsoid (the body), random mu inside it, with
+// zero pockets (gas) and scattered zero voxels.
+Volume air_volume(std::array<int64_t, 3> dims, Vec spacing, Eigen::Matrix3d direction, std::mt19937_64& rng) {
+  Volume v = make_volume(dims, spacing, Vec(-3, 2, -1), direction, rng);
+  std::uniform_real_distribution<double> u(0, 1);
+  const Vec c(0.45 * dims[0], 0.55 * dims[1], 0.5 * dims[2]),
+      r(0.3 * dims[0], 0.28 * dims[1], 0.35 * dims[2]);
+  for (int64_t k = 0; k < dims[2]; ++k)
+    for (int64_t j = 0; j < dims[1]; ++j)
+      for (int64_t i = 0; i < dims[0]; ++i) {
+        const Vec q((i + 0.5 - c[0]) / r[0], (j + 0.5 - c[1]) / r[1], (k + 0.5 - c[2]) / r[2]);
+        const Vec gas(q[0] - 0.3, q[1] + 0.2, q[2]);
+        if (q.squaredNorm() > 1.0 || gas.squaredNorm() < 0.06 || u(rng) < 0.02)
+          v.data[v.index(i, j, k)] = 0.0f;
+      }
+  return v;
+}
+
+struct PathConfig {
+  ExactCaster::Path path;
+  bool skip;
+};
+
+std::vector<PathConfig> path_configs() {
+  std::vector<PathConfig> configs;
+  for (ExactCaster::Path p : supported_paths())
+    for (bool skip : {false, true}) configs.push_back({p, skip});
+  return configs;
+}
+
+std::string config_name(const PathConfig& c) {
+  return std::string(ExactCaster::path_name(c.path)) + (c.skip ? " + skipping" : "");
+}
+
+void expect_same_ray(const RayIntegral& got, const RayIntegral& want, const std::string& what) {
+  ASSERT_EQ(std::memcmp(&got.U, &want.U, sizeof(double)), 0) << what << ": " << got.U << " vs " << want.U;
+  ASSERT_EQ(std::memcmp(&got.L_mm, &want.L_mm, sizeof(double)), 0) << what;
+  ASSERT_EQ(got.steps, want.steps) << what;
+  ASSERT_EQ(got.general, want.general) << what;
+}
+
+TEST(ExactCasterPaths, EveryPathAndSkippingGiveTheOneRayBits) {
+  test::FpTrap trap;
+  std::mt19937_64 rng(41);
+  std::uniform_real_distribution<double> u(-1, 1);
+  int64_t rays = 0, in_air = 0, general = 0;
+  double empty_share = 1;
+  for (int trial = 0; trial < 6; ++trial) {
+    const bool unit = trial % 2 == 0;  // 1 mm axis-aligned grid: brick faces at integer coordinates
+    const std::array<int64_t, 3> dims{40 + static_cast<int64_t>(rng() % 17),
+                                      36 + static_cast<int64_t>(rng() % 17),
+                                      44 + static_cast<int64_t>(rng() % 17)};
+    const Volume v = air_volume(dims, unit ? Vec(1, 1, 1) : Vec(0.7, 1.3, 0.9),
+                                unit ? Eigen::Matrix3d::Identity() : random_rotation(rng), rng);
+    ExactCaster ref(v);
+    ref.set_path(ExactCaster::Path::scalar);
+    ref.set_skip_empty(false);
+    empty_share = std::min(empty_share, ref.empty_brick_fraction());
+    std::vector<ExactCaster> casters;
+    casters.reserve(8);
+    const std::vector<PathConfig> configs = path_configs();
+    for (const PathConfig& c : configs) {
+      casters.emplace_back(v);
+      casters.back().set_path(c.path);
+      casters.back().set_skip_empty(c.skip);
+    }
+    const Vec n(static_cast<double>(dims[0]), static_cast<double>(dims[1]), static_cast<double>(dims[2]));
+    for (int batch = 0; batch < 120; ++batch) {
+      // Grid-frame segments (voxel i covers [i, i + 1) along each axis).
+      const int count = 1 + static_cast<int>(rng() % ExactCaster::kPacketSize);
+      Vec a = n.cwiseProduct(Vec(0.5, 0.5, 0.5)) + 60.0 * Vec(u(rng), u(rng), u(rng));
+      Vec b[ExactCaster::kPacketSize];
+      double len[ExactCaster::kPacketSize];
+      const Vec dir = Vec(u(rng), u(rng), u(rng)).normalized();
+      for (int l = 0; l < count; ++l) {
+        switch (batch % 8) {
+          case 0:  // neighbouring pixels of a cone beam
+            b[l] = a + 120.0 * dir + 0.4 * l * Vec(1, 0.3, -0.2);
+            break;
+          case 1:  // in a brick face (x = 8 or 16), oblique in y and z
+            if (l == 0) a = Vec(8.0 * (1 + rng() % 2), -5.0 + u(rng), -7.0 + u(rng));
+            b[l] = Vec(a.x(), n.y() + 5 + l, n.z() + 3 * u(rng));
+            break;
+          case 2:  // 45-degree rays whose x and y crossings are a few ulps apart (no margin: ties, the
+                   // general loop), and rays through brick corners
+            if (l == 0) {
+              const double phase = 0.05 + 0.9 * std::abs(u(rng)),
+                           ulps = static_cast<double>(int(rng() % 41) - 20);
+              a = Vec(-8 + phase, -8 + phase + ulps * 0x1p-49, 0.3 + 0.4 * std::abs(u(rng)));
+            }
+            b[l] = l % 2 ? Vec(64, 64, 64 + l) : a + Vec(70, 70, 35.0 + 0.5 * l);
+            break;
+          case 3:  // axis-parallel through air and body
+            b[l] = a + Vec(l % 3 == 0 ? 90 : 0, l % 3 == 1 ? 90 : 0, l % 3 == 2 ? 90 : 0);
+            if (l == 0) a = Vec(1.5 + (rng() % 30), 2.0 + (rng() % 30), -20);
+            break;
+          case 4:  // source inside the air of the volume box, pixels around it
+            if (l == 0) a = Vec(1.0 + u(rng), 1.0 + std::abs(u(rng)), 2.0);
+            b[l] = a + 80.0 * Vec(u(rng), u(rng), u(rng));
+            break;
+          case 5:  // short segments ending in air or in the body
+            b[l] = n.cwiseProduct(Vec(0.5 + 0.45 * u(rng), 0.5 + 0.45 * u(rng), 0.5 + 0.45 * u(rng)));
+            break;
+          case 6:  // wholly in air: a corner of the box
+            if (l == 0) a = Vec(-3, 0.5, 0.5);
+            b[l] = Vec(6.0 + l * 0.5, 0.5 + 0.3 * l, 3.0);
+            break;
+          default:  // mixed major axes and misses in one packet
+            b[l] = a + 90.0 * Vec(u(rng), u(rng), u(rng));
+        }
+        len[l] = (b[l] - a).norm() * 0.9;
+      }
+      for (size_t k = 0; k < casters.size(); ++k) {
+        RayIntegral got[ExactCaster::kPacketSize];
+        casters[k].integrate_grid_packet(a, b, len, count, got);
+        for (int l = 0; l < count; ++l) {
+          const RayIntegral want = ref.integrate_grid(a, b[l], len[l]);
+          const std::string what = config_name(configs[k]) + ", trial " + std::to_string(trial) + " batch " +
+                                   std::to_string(batch) + " lane " + std::to_string(l);
+          expect_same_ray(got[l], want, what + " (packet)");
+          expect_same_ray(casters[k].integrate_grid(a, b[l], len[l]), want, what + " (one ray)");
+          if (k == 0) {
+            ++rays;
+            in_air += want.L_mm > 0 && want.U == 0.0;
+            general += want.general;
+          }
+        }
+      }
+    }
+  }
+  EXPECT_GT(empty_share, 0.2) << "the volumes must have empty bricks";
+  EXPECT_GT(in_air, 20) << "rays wholly in air";
+  EXPECT_GT(general, 0) << "no ray took the general loop";
+  std::printf(
+      "[ paths ] %zu configurations x %lld rays bit-identical (%lld wholly in air, %lld general loop)\n",
+      path_configs().size(), static_cast<long long>(rays), static_cast<long long>(in_air),
+      static_cast<long long>(general));
+}
+
+// Whole images at oblique poses, at a size users run (512 x 384 on a 128 x 112 x 120 volume with air):
+// every configuration renders the reference's bits, and skipping leaves out most of the air.
+TEST(ExactCasterPaths, EveryPathRendersTheSameImage) {
+  std::mt19937_64 rng(42);
+  const Volume v = air_volume({128, 112, 120}, Vec(1.1, 0.9, 1.0), random_rotation(rng), rng);
+  Imager im = test::ap_imager(512, 384, 0.6, 400.0, 600.0);
+  im.source_w_mm = Vec(7, -400, -3);
+  RenderRequest req;
+  req.want_L = true;
+  ExactCaster ref(v);
+  ref.set_path(ExactCaster::Path::scalar);
+  ref.set_skip_empty(false);
+  EXPECT_GT(ref.empty_brick_fraction(), 0.3);
+  for (const Pose& pose :
+       {test::euler_pose({3, -2, 5, 20, -10, 30}), test::euler_pose({0, 0, 0, 90, 0, 0})}) {
+    const Image want = ref.render(im, pose, req);
+    for (const PathConfig& c : path_configs()) {
+      ExactCaster caster(v);
+      caster.set_path(c.path);
+      caster.set_skip_empty(c.skip);
+      RenderStats stats;
+      const Image got = caster.render(im, pose, req, &stats);
+      ASSERT_EQ(got.names, want.names);
+      for (size_t ch = 0; ch < want.channels.size(); ++ch)
+        ASSERT_EQ(std::memcmp(got.channels[ch].data(), want.channels[ch].data(),
+                              want.channels[ch].size() * sizeof(double)),
+                  0)
+            << config_name(c) << ", channel " << want.names[ch];
+    }
+  }
+}
+
+TEST(ExactCasterPaths, AllZeroVolumeGivesPositiveZeroAndNanVoxelsStayNan) {
+  std::mt19937_64 rng(43);
+  Volume v = make_volume({30, 26, 34}, Vec(1, 1, 1), Vec::Zero(), Eigen::Matrix3d::Identity(), rng);
+  std::fill(v.data.begin(), v.data.end(), 0.0f);
+  for (const PathConfig& c : path_configs()) {
+    ExactCaster caster(v);
+    caster.set_path(c.path);
+    caster.set_skip_empty(c.skip);
+    EXPECT_EQ(caster.empty_brick_fraction(), 1.0);
+    const Vec a(-20, 13, 17);
+    const Vec b[2] = {Vec(50, 14, 18), Vec(50, 30, -5)};
+    const double len[2] = {70, 70};
+    RayIntegral out[2];
+    caster.integrate_grid_packet(a, b, len, 2, out);
+    for (const RayIntegral& r : out) {
+      EXPECT_EQ(r.U, 0.0) << config_name(c);
+      EXPECT_FALSE(std::signbit(r.U)) << config_name(c);
+      EXPECT_GT(r.L_mm, 0.0);
+    }
+  }
+  // A NaN voxel (a corrupt volume): its brick is not empty, so every configuration carries it.
+  v.data[v.index(15, 13, 17)] = std::numeric_limits<float>::quiet_NaN();
+  for (const PathConfig& c : path_configs()) {
+    ExactCaster caster(v);
+    caster.set_path(c.path);
+    caster.set_skip_empty(c.skip);
+    EXPECT_TRUE(std::isnan(caster.integrate_grid(Vec(-20, 13.5, 17.5), Vec(50, 13.5, 17.5), 70).U))
+        << config_name(c);
+    EXPECT_EQ(caster.integrate_grid(Vec(-20, 3.5, 27.5), Vec(50, 3.5, 27.5), 70).U, 0.0) << config_name(c);
+  }
+}
+
+// Skipping is chosen by measurement: on for a volume with empty bricks, off for one without; the
+// environment variables force a path or the skipping, and a bad value fails naming the variable.
+TEST(ExactCasterPaths, AutomaticSkippingAndEnvironmentVariables) {
+  std::mt19937_64 rng(44);
+  const Volume air = air_volume({48, 48, 48}, Vec(1, 1, 1), Eigen::Matrix3d::Identity(), rng);
+  const Volume dense = make_volume({48, 48, 48}, Vec(1, 1, 1), Vec::Zero(), Eigen::Matrix3d::Identity(), rng);
+  const char* saved_path = std::getenv("DRRLAB_EXACT_PATH");
+  const char* saved_skip = std::getenv("DRRLAB_EXACT_SKIP");
+  const std::string keep_path = saved_path ? saved_path : "", keep_skip = saved_skip ? saved_skip : "";
+  unsetenv("DRRLAB_EXACT_PATH");
+  unsetenv("DRRLAB_EXACT_SKIP");
+  EXPECT_TRUE(ExactCaster(air).skip_empty());
+  EXPECT_FALSE(ExactCaster(dense).skip_empty());
+  EXPECT_EQ(ExactCaster(dense).empty_brick_fraction(), 0.0);
+  setenv("DRRLAB_EXACT_SKIP", "0", 1);
+  EXPECT_FALSE(ExactCaster(air).skip_empty());
+  setenv("DRRLAB_EXACT_SKIP", "1", 1);
+  EXPECT_TRUE(ExactCaster(dense).skip_empty());
+  setenv("DRRLAB_EXACT_SKIP", "yes", 1);
+  EXPECT_THROW(
+      {
+        try {
+          ExactCaster c(air);
+        } catch (const Error& e) {
+          EXPECT_NE(std::string(e.what()).find("DRRLAB_EXACT_SKIP"), std::string::npos) << e.what();
+          throw;
+        }
+      },
+      Error);
+  unsetenv("DRRLAB_EXACT_SKIP");
+  setenv("DRRLAB_EXACT_PATH", "scalar", 1);
+  EXPECT_EQ(ExactCaster(air).path(), ExactCaster::Path::scalar);
+  for (ExactCaster::Path p : supported_paths()) {
+    setenv("DRRLAB_EXACT_PATH", ExactCaster::path_name(p), 1);
+    EXPECT_EQ(ExactCaster(air).path(), p);
+  }
+  setenv("DRRLAB_EXACT_PATH", "neon", 1);
+  try {
+    ExactCaster c(air);
+    ADD_FAILURE() << "no error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("DRRLAB_EXACT_PATH"), std::string::npos) << e.what();
+  }
+  if (keep_path.empty())
+    unsetenv("DRRLAB_EXACT_PATH");
+  else
+    setenv("DRRLAB_EXACT_PATH", keep_path.c_str(), 1);
+  if (keep_skip.empty())
+    unsetenv("DRRLAB_EXACT_SKIP");
+  else
+    setenv("DRRLAB_EXACT_SKIP", keep_skip.c_str(), 1);
+  std::printf("[ paths ] this CPU runs:");
+  for (ExactCaster::Path p : supported_paths()) std::printf(" %s", ExactCaster::path_name(p));
+  std::printf(" (default %s)\n", ExactCaster::path_name(ExactCaster::default_path()));
 }
 
 }  // namespace

@@ -7,6 +7,7 @@
 
 #include "core/error.h"
 #include "core/scene.h"
+#include "core/shard.h"
 #include "core/strict_json.h"
 #include "reference/transgraph/transgraph.h"
 
@@ -86,9 +87,8 @@ TransgraphSettings parse_transgraph_settings(const Scene& scene) {
 }
 
 std::array<int32_t, 2> transgraph_shard_rows(int32_t nt, int32_t index, int32_t count) {
-  DRRLAB_CHECK(count >= 1 && index >= 0 && index < count && nt >= 0, "bad shard");
-  auto edge = [nt, count](int64_t i) { return static_cast<int32_t>(static_cast<int64_t>(nt) * i / count); };
-  return {edge(index), edge(index + 1)};
+  const auto [first, end] = shard_range(nt, index, count);
+  return {static_cast<int32_t>(first), static_cast<int32_t>(end)};
 }
 
 std::array<int32_t, 2> parse_transgraph_shard(const std::string& text, const std::string& what) {

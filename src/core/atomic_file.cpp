@@ -18,6 +18,9 @@ namespace fs = std::filesystem;
 namespace {
 
 constexpr size_t kBufferBytes = size_t{1} << 20;
+// A piece at least this large, with nothing buffered before it, is written as it is: a file encoded in
+// memory (EXR, PNG, CSV) reaches the kernel in one write(), without a copy.
+constexpr size_t kWriteThroughBytes = size_t{64} << 10;
 
 std::string errno_text(int e) { return std::strerror(e); }
 
@@ -52,7 +55,9 @@ void check_output_folder(const fs::path& target) {
 AtomicFile::AtomicFile(const fs::path& target, std::string what) : target_(target), what_(std::move(what)) {
   check_output_folder(target_);
   temp_ = temp_path_beside(target_);
-  buffer_.resize(kBufferBytes);  // before the file exists: a failed allocation leaves nothing behind
+  // Before the file exists: a failed allocation leaves nothing behind. Not zero-filled: a page is only
+  // touched when a write uses it (zeroing 1 MiB per file, and its page faults, cost more than the write).
+  buffer_.reset(new char[kBufferBytes]);
   fd_ = ::open(temp_.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0666);
   if (fd_ < 0)
     fail(target_.string(),
@@ -76,16 +81,20 @@ void AtomicFile::fail_here(const std::string& why) {
   fail(target_.string(), "cannot write the " + what_ + ": " + why + " (no file written)");
 }
 
-void AtomicFile::flush() {
+void AtomicFile::write_through(const char* data, size_t n) {
   size_t done = 0;
-  while (done < buffered_) {
-    const ssize_t n = ::write(fd_, buffer_.data() + done, buffered_ - done);
-    if (n < 0 && errno == EINTR) continue;
-    if (n < 0) fail_here(errno_text(errno) + " after " + std::to_string(written_ + done) + " bytes");
-    if (n == 0) fail_here("the file system accepted no more bytes after " + std::to_string(written_ + done));
-    done += static_cast<size_t>(n);
+  while (done < n) {
+    const ssize_t m = ::write(fd_, data + done, n - done);
+    if (m < 0 && errno == EINTR) continue;
+    if (m < 0) fail_here(errno_text(errno) + " after " + std::to_string(written_ + done) + " bytes");
+    if (m == 0) fail_here("the file system accepted no more bytes after " + std::to_string(written_ + done));
+    done += static_cast<size_t>(m);
   }
-  written_ += buffered_;
+  written_ += n;
+}
+
+void AtomicFile::flush() {
+  write_through(buffer_.get(), buffered_);
   buffered_ = 0;
 }
 
@@ -93,19 +102,23 @@ void AtomicFile::write(const void* data, size_t n) {
   DRRLAB_CHECK(!closed_ && !failed_, "AtomicFile::write after close or a failure");
   const auto* p = static_cast<const char*>(data);
   while (n > 0) {
-    const size_t m = std::min(n, buffer_.size() - buffered_);
-    std::memcpy(buffer_.data() + buffered_, p, m);
+    if (buffered_ == 0 && n >= kWriteThroughBytes) {
+      write_through(p, n);
+      return;
+    }
+    const size_t m = std::min(n, kBufferBytes - buffered_);
+    std::memcpy(buffer_.get() + buffered_, p, m);
     buffered_ += m;
     p += m;
     n -= m;
-    if (buffered_ == buffer_.size()) flush();
+    if (buffered_ == kBufferBytes) flush();
   }
 }
 
 void AtomicFile::close(std::optional<uint64_t> expected_bytes, const Verify& verify) {
   DRRLAB_CHECK(!closed_ && !failed_, "AtomicFile::close twice or after a failure");
   flush();
-  std::vector<char>().swap(buffer_);
+  buffer_.reset();
   if (expected_bytes && *expected_bytes != written_)
     fail_here("wrote " + std::to_string(written_) + " bytes but the file should have " +
               std::to_string(*expected_bytes));

@@ -22,6 +22,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <functional>
+#include <memory>
 #include <optional>
 #include <string>
 #include <string_view>
@@ -51,12 +52,14 @@ class AtomicFile {
 
  private:
   void flush();
+  void write_through(const char* data, size_t n);  // straight to the file, retrying short writes
   [[noreturn]] void fail_here(const std::string& why);
 
   std::filesystem::path target_, temp_;
   std::string what_;
   int fd_ = -1;
-  std::vector<char> buffer_;
+  // 1 MiB, not zero-filled; a write of 64 KiB or more with nothing buffered bypasses it (one write()).
+  std::unique_ptr<char[]> buffer_;
   size_t buffered_ = 0;
   uint64_t written_ = 0;
   bool closed_ = false, committed_ = false, failed_ = false;

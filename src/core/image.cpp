@@ -17,7 +17,10 @@
 #include <cstdio>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <set>
+#include <stdexcept>
+#include <string_view>
 #include <system_error>
 #include <tuple>
 #include <utility>
@@ -77,24 +80,82 @@ void check_image(const std::string& context, const Image& image) {
   }
 }
 
-// An EXR encoded in memory, so that its bytes go through the checked writer (AtomicFile).
-// OpenEXR seeks back to fill in the offset tables, hence seekp within the buffer.
+// An EXR encoded in memory, so that its bytes go through the checked writer (AtomicFile) in one
+// write. OpenEXR seeks back to fill in the offset tables, hence seekp within the buffer. The buffer
+// grows without zero-filling (the bytes are overwritten anyway), can be sized up front, and is the
+// calling thread's, kept from file to file (up to kKeepBytes): fresh memory costs a page fault per 4 KiB.
 class MemoryOStream : public Imf::OStream {
  public:
-  explicit MemoryOStream(const std::string& name) : Imf::OStream(name.c_str()) {}
+  MemoryOStream(const std::string& name, size_t reserve) : Imf::OStream(name.c_str()) {
+    std::swap(bytes_, kept().bytes);
+    std::swap(capacity_, kept().capacity);
+    grow(reserve);
+  }
+  ~MemoryOStream() override {
+    if (capacity_ <= kKeepBytes && capacity_ > kept().capacity) {
+      std::swap(bytes_, kept().bytes);
+      std::swap(capacity_, kept().capacity);
+    }
+  }
+  MemoryOStream(const MemoryOStream&) = delete;
+  MemoryOStream& operator=(const MemoryOStream&) = delete;
   void write(const char c[], int n) override {
     const size_t end = pos_ + static_cast<size_t>(n);
-    if (end > bytes_.size()) bytes_.resize(end);
-    std::memcpy(bytes_.data() + pos_, c, static_cast<size_t>(n));
+    if (end > capacity_) grow(std::max(end, 2 * capacity_));
+    std::memcpy(bytes_.get() + pos_, c, static_cast<size_t>(n));
     pos_ = end;
+    size_ = std::max(size_, end);
   }
   uint64_t tellp() override { return pos_; }
   void seekp(uint64_t pos) override { pos_ = static_cast<size_t>(pos); }
-  const std::string& bytes() const { return bytes_; }
+  std::string_view bytes() const { return {bytes_.get(), size_}; }
 
  private:
-  std::string bytes_;
-  size_t pos_ = 0;
+  static constexpr size_t kKeepBytes = size_t{64} << 20;
+  struct Kept {
+    std::unique_ptr<char[]> bytes;
+    size_t capacity = 0;
+  };
+  static Kept& kept() {
+    thread_local Kept k;
+    return k;
+  }
+  void grow(size_t capacity) {
+    if (capacity <= capacity_) return;
+    std::unique_ptr<char[]> more(new char[capacity]);
+    if (size_ > 0) std::memcpy(more.get(), bytes_.get(), size_);
+    bytes_ = std::move(more);
+    capacity_ = capacity;
+  }
+  std::unique_ptr<char[]> bytes_;
+  size_t capacity_ = 0, size_ = 0, pos_ = 0;
+};
+
+// A string attribute (type "string", the same bytes on disk as Imf::StringAttribute) that refers to
+// the caller's string and writes it in one piece. OpenEXR 3.1's StringAttribute writes its value one
+// byte at a time through a std::ostringstream (ImfStringAttribute.cpp, Header::writeTo), about 20 ns
+// a byte: for drrlab.scene, which holds every pose of the scene, that was most of the time of a
+// 256x256 image of a 1000-pose scene. Only for writing: `value` must outlive every copy (the
+// headers of one write_exr call).
+class StringRefAttribute : public Imf::Attribute {
+ public:
+  explicit StringRefAttribute(const std::string& value) : value_(&value) {}
+  const char* typeName() const override { return Imf::StringAttribute::staticTypeName(); }
+  Imf::Attribute* copy() const override { return new StringRefAttribute(*value_); }
+  void writeValueTo(Imf::OStream& os, int) const override {
+    os.write(value_->data(), static_cast<int>(value_->size()));
+  }
+  void readValueFrom(Imf::IStream&, int, int) override {
+    throw std::logic_error("StringRefAttribute is only written");
+  }
+  void copyValueFrom(const Imf::Attribute& other) override {
+    const auto* o = dynamic_cast<const StringRefAttribute*>(&other);
+    if (!o) throw std::logic_error("StringRefAttribute: copy from another type");
+    value_ = o->value_;
+  }
+
+ private:
+  const std::string* value_;
 };
 
 // Encodes with `encode()` (which returns the bytes), then writes them atomically: the
@@ -211,6 +272,7 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts, ExrCompr
 
   std::vector<Imf::Header> headers;
   headers.reserve(parts.size());
+  size_t header_bytes = 0, pixel_bytes = 0;
   // The display window is an attribute every part of a multi-part file must share, so it
   // covers the largest part; each part's own size is its data window.
   const Imath::Box2i display(Imath::V2i(0, 0), Imath::V2i(max_width - 1, max_height - 1));
@@ -227,32 +289,50 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts, ExrCompr
       check_exr_name(where, "attribute", key);
       if (reserved_attribute(header, key))
         fail(where, "attribute name " + quote(key) + " is reserved by EXR");
-      header.insert(key, Imf::StringAttribute(value));
+      // An attribute's size is an int in the file.
+      if (value.size() > static_cast<size_t>(std::numeric_limits<int>::max()))
+        fail(where, "attribute " + quote(key) + " is longer than 2 GiB");
+      header.insert(key, StringRefAttribute(value));
+      header_bytes += key.size() + value.size() + 16;
     }
     headers.push_back(std::move(header));
+    // Uncompressed: per scanline its y and size (8 bytes), 4 bytes a float, and an 8-byte offset.
+    for (size_t c = 0; c < part.image.channels.size(); ++c) header_bytes += 64 + part.image.names[c].size();
+    pixel_bytes += static_cast<size_t>(part.image.height) *
+                   (16 + 4 * static_cast<size_t>(part.image.width) * part.image.channels.size());
   }
 
-  write_encoded(path, "EXR", [&] {
-    MemoryOStream stream(context);
-    {
-      Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
-      for (size_t p = 0; p < parts.size(); ++p) {
-        const Image& image = parts[p].image;
-        // Converted one part at a time so peak memory stays near one part's float copy.
-        std::vector<std::vector<float>> data(image.channels.size());
-        Imf::FrameBuffer frame;
-        for (size_t c = 0; c < image.channels.size(); ++c) {
-          data[c].assign(image.channels[c].begin(), image.channels[c].end());
-          frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(data[c].data()),
-                                                  sizeof(float), sizeof(float) * image.width));
-        }
-        Imf::OutputPart out(file, static_cast<int>(p));
-        out.setFrameBuffer(frame);
-        out.writePixels(image.height);
+  check_output_folder(path);
+  // Sized for the uncompressed file, so that the buffer is not regrown (a compressed file is smaller).
+  MemoryOStream stream(context, header_bytes + pixel_bytes + 4096);
+  try {
+    Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
+    for (size_t p = 0; p < parts.size(); ++p) {
+      const Image& image = parts[p].image;
+      // Converted one part at a time so peak memory stays near one part's float copy; the buffer is the
+      // calling thread's, reused from file to file (a fresh one costs a page fault per 4 KiB).
+      thread_local std::vector<float> data;
+      const size_t n = pixel_count(image.width, image.height);
+      data.resize(n * image.channels.size());
+      Imf::FrameBuffer frame;
+      for (size_t c = 0; c < image.channels.size(); ++c) {
+        float* dst = data.data() + c * n;
+        const double* src = image.channels[c].data();
+        for (size_t i = 0; i < n; ++i) dst[i] = static_cast<float>(src[i]);
+        frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(dst), sizeof(float),
+                                                sizeof(float) * image.width));
       }
-    }  // the file object writes its offset tables when it goes
-    return stream.bytes();
-  });
+      Imf::OutputPart out(file, static_cast<int>(p));
+      out.setFrameBuffer(frame);
+      out.writePixels(image.height);
+      if (data.size() > (size_t{16} << 20)) std::vector<float>().swap(data);  // keep no more than 64 MiB
+    }
+  } catch (const Error&) {  // the file object writes its offset tables when it goes (end of the try)
+    throw;
+  } catch (const std::exception& e) {  // Iex::BaseExc derives from it
+    fail(context, std::string("cannot write EXR: ") + one_line(e.what()));
+  }
+  write_file_atomically(path, stream.bytes(), "EXR");
 }
 
 std::vector<ExrPart> read_exr(const fs::path& path) {

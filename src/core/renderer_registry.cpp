@@ -44,4 +44,10 @@ std::string RendererRegistry::names_text() const {
   return out;
 }
 
+void require_mesh_support(const RenderMethod& method, bool has_meshes, const std::string& file) {
+  if (has_meshes && !method.capabilities.meshes)
+    fail(file, "volume.meshes: method \"" + method.name +
+                   "\" does not composite meshes: " + method.no_meshes_reason);
+}
+
 }  // namespace drrlab

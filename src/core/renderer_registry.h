@@ -60,6 +60,10 @@ struct RenderMethod {
   std::function<void(const nlohmann::json&, const std::string& file)> check_settings;
 };
 
+// Fails naming `file` (volume.meshes) when the scene has meshes and `method` does not composite them:
+// when the scene is parsed and again when a renderer is made (a scene built in code is not parsed).
+void require_mesh_support(const RenderMethod& method, bool has_meshes, const std::string& file);
+
 class RendererRegistry {
  public:
   // The process's table (empty until the modules register their methods).

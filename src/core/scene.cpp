@@ -7,6 +7,7 @@
 
 #include "core/error.h"
 #include "core/renderer_registry.h"
+#include "core/shard.h"
 #include "core/strict_json.h"
 
 namespace drrlab {
@@ -429,9 +430,7 @@ Scene parse_scene(const json& j, const std::filesystem::path& file_path) {
   f.finish();
   using Input = MethodCapabilities::Input;
   const RenderMethod* method = RendererRegistry::global().find(scene.render.method);
-  if (!scene.volume.meshes.empty() && !method->capabilities.meshes)
-    fail(file, "volume.meshes: method \"" + method->name +
-                   "\" does not composite meshes: " + method->no_meshes_reason);
+  require_mesh_support(*method, !scene.volume.meshes.empty(), file);
   const Input input = method->capabilities.input;
   if (!scene.volume.has_base()) {
     // Meshes alone: every method that composites meshes renders them.
@@ -481,10 +480,8 @@ json default_scene_json() {
 
 std::filesystem::path output_path_for_pose(const std::filesystem::path& path, size_t pose, size_t count) {
   if (count <= 1) return path;
-  char suffix[32];
-  std::snprintf(suffix, sizeof suffix, "_%04zu", pose);
   std::filesystem::path out = path;
-  out.replace_filename(path.stem().string() + suffix + path.extension().string());
+  out.replace_filename(path.stem().string() + pose_suffix(pose) + path.extension().string());
   return out;
 }
 

@@ -3,6 +3,7 @@
 #include <unistd.h>
 
 #include "core/error.h"
+#include "core/shard.h"
 
 namespace drrlab {
 
@@ -58,9 +59,7 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
     fail(scene.file.string(),
          std::string(scene.render.wants("L") ? "render.channels \"L\"" : "attenuation.mu_air_per_mm") +
              ": method \"" + method->name + "\" gives no path length");
-  if (!scene.volume.meshes.empty() && !method->capabilities.meshes)
-    fail(scene.file.string(), "volume.meshes: method \"" + method->name +
-                                  "\" does not composite meshes: " + method->no_meshes_reason);
+  require_mesh_support(*method, !scene.volume.meshes.empty(), scene.file.string());
   using Input = MethodCapabilities::Input;
   if (!scene.volume.has_base()) {
     // Meshes alone.
@@ -76,10 +75,14 @@ std::unique_ptr<Renderer> make_renderer(const Scene& scene, const SceneData& dat
 #include <tbb/task_arena.h>
 
 #include <chrono>
+#include <condition_variable>
 #include <cstdio>
 #include <deque>
 #include <fstream>
+#include <functional>
 #include <future>
+#include <mutex>
+#include <thread>
 
 #include "drrlab/version.h"
 
@@ -127,6 +130,60 @@ void check_writable(const std::filesystem::path& path, const std::string& field)
   std::filesystem::remove(probe, ec);
 }
 
+// A fixed set of writer threads, fed in order. Each job's future carries its error. Threads that live for the
+// whole run keep their buffers (the EXR writer's, malloc's arenas) from file to file, where a thread per
+// file (std::async) started each file with fresh memory: a page fault per 4 KiB. The destructor drops the
+// jobs not yet started and waits for those running, so nothing it was given outlives what it refers to.
+class WriterPool {
+ public:
+  explicit WriterPool(size_t threads) {
+    for (size_t t = 0; t < threads; ++t) threads_.emplace_back([this] { work(); });
+  }
+  ~WriterPool() {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      stop_ = true;
+      jobs_.clear();  // their futures report a broken promise; nobody waits for them
+    }
+    ready_.notify_all();
+    for (std::thread& t : threads_) t.join();
+  }
+  WriterPool(const WriterPool&) = delete;
+  WriterPool& operator=(const WriterPool&) = delete;
+
+  std::future<void> submit(std::function<void()> job) {
+    std::packaged_task<void()> task(std::move(job));
+    std::future<void> done = task.get_future();
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      jobs_.push_back(std::move(task));
+    }
+    ready_.notify_one();
+    return done;
+  }
+
+ private:
+  void work() {
+    for (;;) {
+      std::packaged_task<void()> task;
+      {
+        std::unique_lock<std::mutex> lock(mutex_);
+        ready_.wait(lock, [this] { return stop_ || !jobs_.empty(); });
+        if (jobs_.empty()) return;  // stop_
+        task = std::move(jobs_.front());
+        jobs_.pop_front();
+      }
+      task();  // an exception goes to the job's future
+    }
+  }
+
+  std::mutex mutex_;
+  std::condition_variable ready_;
+  std::deque<std::packaged_task<void()>> jobs_;
+  bool stop_ = false;
+  std::vector<std::thread> threads_;
+};
+
 }  // namespace
 
 SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& output, bool progress,
@@ -140,16 +197,14 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   const bool one_file = !scene.output_per_pose && scene.poses.size() > 1;
   size_t first_pose = 0, end_pose = scene.poses.size();
   if (shard[1] > 0) {
-    DRRLAB_CHECK(shard[0] >= 0 && shard[0] < shard[1], "bad shard");
     if (one_file)
       fail(scene.file.string(),
            "output.per_pose: false writes one file of every pose, which --shard cannot split; "
            "set output.per_pose to true");
-    const auto edge = [&](int64_t i) {
-      return static_cast<size_t>(static_cast<int64_t>(scene.poses.size()) * i / shard[1]);
-    };
-    first_pose = edge(shard[0]);
-    end_pose = edge(shard[0] + 1);
+    // As `transgraph build --shard` splits C0 rows (transgraph_shard_rows).
+    const auto [first, end] = shard_range(static_cast<int64_t>(scene.poses.size()), shard[0], shard[1]);
+    first_pose = static_cast<size_t>(first);
+    end_pose = static_cast<size_t>(end);
   }
 
   const auto t_prepare = std::chrono::steady_clock::now();
@@ -171,12 +226,21 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
   // compression: handing uncompressed blocks to threads only adds wake-ups).
   set_exr_threads(scene.output_compression == ExrCompression::none ? 0
                                                                    : tbb::this_task_arena::max_concurrency());
-  // kSets sets of images: pose p renders into set p % kSets while the files of up to kSets - 1 earlier
-  // poses are written from the others, each by its own writer (so that one file's fsync does not hold up
-  // the next). Each file's bytes depend only on its pose, so they are those of a serial run. A set's
-  // images are reused from pose to pose (Renderer::render_into), so the loop allocates nothing.
-  constexpr size_t kSets = 4;
-  std::vector<ExrPart> sets[kSets], all;
+  // n_sets sets of images: pose p renders into set p % n_sets while the files of up to n_sets - 1 earlier
+  // poses are written from the others, by n_sets - 1 writer threads, so that the fsyncs of several files
+  // overlap (one fsync waits for the disk, not for a core: 256^2 U files came out 10-30 % faster with 7
+  // writers than with 3). Large images get 4 sets, as many as before, to bound the memory (a set holds a
+  // pose's float64 images, a writer a file's float32 copy and its bytes). Each file's bytes depend only on
+  // its pose, so they are those of a serial run. A set's images and attributes are reused from pose to
+  // pose (Renderer::render_into), so the loop allocates nothing; the scene's text, the same in every
+  // file, is copied into a set once.
+  constexpr size_t kMaxSets = 8;
+  const size_t channels_per_pose =
+      3 +
+      (scene.render.derivatives ? scene.poses.empty() ? 0 : scene.poses.front().parameter_names().size() : 0);
+  const bool small_poses = total_pixels * static_cast<int64_t>(channels_per_pose) * 8 <= (int64_t{32} << 20);
+  const size_t n_sets = small_poses ? kMaxSets : 4;
+  std::vector<ExrPart> sets[kMaxSets], all;
   auto write_pose = [&](size_t p, const std::vector<ExrPart>& parts) {
     write_exr(output_path_for_pose(out_path, p, scene.poses.size()), parts, scene.output_compression);
     if (scene.preview) {
@@ -185,27 +249,25 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
                         img.channel(scene.preview->channel), img.width, img.height, scene.preview->window);
     }
   };
-  std::deque<std::future<void>> writing;  // in pose order; after what it uses: each destructor waits
+  std::deque<std::future<void>> writing;  // in pose order
+  // After what its jobs use (sets, write_pose): its destructor, which waits for the running jobs, runs first.
+  std::optional<WriterPool> writers;
+  if (!one_file) writers.emplace(std::min(n_sets - 1, end_pose - first_pose));
   const auto t_loop = std::chrono::steady_clock::now();
   for (size_t p = first_pose; p < end_pose; ++p) {
-    if (writing.size() == kSets) {  // the write of pose p - kSets, whose set pose p renders into
-      writing.front().get();        // (rethrows its error)
+    if (writing.size() == n_sets) {  // the write of pose p - n_sets, whose set pose p renders into
+      writing.front().get();         // (rethrows its error)
       writing.pop_front();
     }
-    std::vector<ExrPart>& parts = sets[p % kSets];
+    std::vector<ExrPart>& parts = sets[p % n_sets];
     parts.resize(scene.imagers.size());
     const auto t_render = std::chrono::steady_clock::now();
     for (size_t k = 0; k < scene.imagers.size(); ++k) {
       const Imager& imager = scene.imagers[k];
       ExrPart& part = parts[k];
-      if (one_file) {
-        char suffix[32];
-        std::snprintf(suffix, sizeof suffix, "_%04zu", p);
-        part.name = imager.name + suffix;
-      } else {
-        part.name = imager.name;
-      }
-      part.attributes.clear();
+      part.name = one_file ? imager.name + pose_suffix(p) : imager.name;
+      part.attributes.erase("drrlab.saturated_pixels");
+      part.attributes.erase("drrlab.flagged_mesh_rays");
       const int64_t saturated_before = stats.saturated_pixels, flagged_before = stats.flagged_mesh_rays;
       renderer->render_into(imager, scene.poses[p], request, part.image, &stats);
       if (const int64_t saturated = stats.saturated_pixels - saturated_before; saturated > 0)
@@ -224,7 +286,8 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
             break;
           }
       }
-      part.attributes["drrlab.scene"] = scene_text;
+      std::string& scene_attribute = part.attributes["drrlab.scene"];
+      if (scene_attribute.empty()) scene_attribute = scene_text;  // a fresh set's part (never empty after)
       part.attributes["drrlab.pose"] = scene.poses[p].to_string();
       part.attributes["drrlab.version"] = kVersion;
       part.attributes["drrlab.method"] = scene.render.method;
@@ -235,7 +298,7 @@ SceneRenderReport render_scene(const Scene& scene, const std::filesystem::path& 
       parts.clear();
       continue;
     }
-    writing.push_back(std::async(std::launch::async, [&write_pose, &parts, p] { write_pose(p, parts); }));
+    writing.push_back(writers->submit([&write_pose, &parts, p] { write_pose(p, parts); }));
     report.written.push_back(output_path_for_pose(out_path, p, scene.poses.size()));
     if (scene.preview)
       report.written.push_back(output_path_for_pose(scene.preview->path, p, scene.poses.size()));

@@ -1,18 +1,26 @@
 // drrlab CLI: what the benchmarks share (app/bench/bench_util.h).
 #include "app/bench/bench_util.h"
 
+#include <fcntl.h>
 #include <malloc.h>
+#include <spawn.h>
 #include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <limits>
 
 #include "core/atomic_file.h"
 #include "core/error.h"
+
+extern char** environ;
 
 namespace drrlab::cli::bench {
 
@@ -80,6 +88,68 @@ Scene method_scene(const std::string& method, double step_voxels) {
   s.render.method = method;
   s.render.step_voxels = step_voxels;
   return s;
+}
+
+fs::path self_executable() {
+  std::error_code ec;
+  const fs::path p = fs::read_symlink("/proc/self/exe", ec);
+  if (ec || p.empty()) fail("/proc/self/exe", "cannot find this executable: " + ec.message());
+  return p;
+}
+
+std::string last_log_line(const fs::path& log) {
+  std::ifstream in(log);
+  std::string line, last;
+  while (std::getline(in, line)) {
+    while (!line.empty() && (line.back() == '\r' || line.back() == ' ')) line.pop_back();
+    if (!line.empty()) last = line;
+  }
+  return last.size() > 300 ? last.substr(0, 300) + "..." : last;
+}
+
+double run_process_timed(const std::vector<std::string>& argv, const fs::path& log,
+                         const std::vector<std::string>& env_extra, const std::string& what) {
+  if (argv.empty()) fail(what, "no command to run");
+  std::vector<char*> args;
+  for (const std::string& a : argv) args.push_back(const_cast<char*>(a.c_str()));
+  args.push_back(nullptr);
+  // The environment: this process's, with each NAME=value of env_extra replacing its NAME.
+  std::vector<std::string> env_store;
+  for (char** e = environ; e && *e; ++e) {
+    const std::string entry(*e);
+    const std::string name = entry.substr(0, entry.find('='));
+    bool replaced = false;
+    for (const std::string& x : env_extra) replaced = replaced || x.substr(0, x.find('=')) == name;
+    if (!replaced) env_store.push_back(entry);
+  }
+  env_store.insert(env_store.end(), env_extra.begin(), env_extra.end());
+  std::vector<char*> envp;
+  for (const std::string& e : env_store) envp.push_back(const_cast<char*>(e.c_str()));
+  envp.push_back(nullptr);
+
+  std::string cmd;  // for messages
+  for (const std::string& a : argv) cmd += (cmd.empty() ? "" : " ") + a;
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, STDOUT_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&actions, STDOUT_FILENO, STDERR_FILENO);
+  posix_spawn_file_actions_addopen(&actions, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
+  pid_t pid = 0;
+  const auto t0 = Clock::now();
+  const int err = posix_spawn(&pid, args[0], &actions, nullptr, args.data(), envp.data());
+  posix_spawn_file_actions_destroy(&actions);
+  if (err != 0) fail(what, "cannot start " + cmd + ": " + std::strerror(err));
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0)
+    if (errno != EINTR) fail(what, "cannot wait for " + cmd + ": " + std::strerror(errno));
+  const double wall = seconds_since(t0);
+  if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) {
+    const std::string why = WIFEXITED(status) ? "exit status " + std::to_string(WEXITSTATUS(status))
+                                              : "killed by signal " + std::to_string(WTERMSIG(status));
+    const std::string last = last_log_line(log);
+    fail(what, why + " for: " + cmd + (last.empty() ? std::string() : " (last output: " + last + ")"));
+  }
+  return wall;
 }
 
 RelativeErrors relative_errors(const std::vector<double>& a, const std::vector<double>& ref) {

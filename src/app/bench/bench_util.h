@@ -94,6 +94,23 @@ double minimum(const std::vector<double>& v);
 double summarise_times(const std::vector<double>& v, bool use_median);
 
 // ---------------------------------------------------------------------------------
+// Child processes
+// ---------------------------------------------------------------------------------
+
+// This executable (/proc/self/exe resolved); fails when it cannot be read.
+std::filesystem::path self_executable();
+
+// Runs argv[0] with `argv` (no shell: nothing is interpreted), its stdout and stderr into `log`
+// (truncated first), `env_extra` ("NAME=value") added to this process's environment, and
+// returns its wall time from spawning it to reaping it. Fails naming `what` (one line, with the
+// last line of the log) when it cannot be started or exits with a non-zero status.
+double run_process_timed(const std::vector<std::string>& argv, const std::filesystem::path& log,
+                         const std::vector<std::string>& env_extra, const std::string& what);
+
+// The last non-empty line of a text file (at most 300 characters), "" when none.
+std::string last_log_line(const std::filesystem::path& log);
+
+// ---------------------------------------------------------------------------------
 // Errors
 // ---------------------------------------------------------------------------------
 

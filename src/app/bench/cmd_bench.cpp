@@ -14,6 +14,14 @@
 //     writing the image ("I/O time", kept in the CSV) but not process start or reading the volume (checked
 //     on 1.9.4: an 8 x 8 DRR of a 5.5 MB volume reports 0.8 ms of a 0.19 s run), so it is the closest to a
 //     render-only time we can get from outside.
+//   * What a user feels is the whole process (start, read, render, write), so each size is also run as
+//     whole processes (unless --no-whole): T(N) = wall time from spawning to reaping one process that
+//     renders N images, for N = 1 and N = K (--whole-poses), and per image = (T(K) - T(1)) / (K - 1), which
+//     cancels the start and the reading of the volume. Ours: `drrlab -q drr SCENE.json` (this executable),
+//     the scene naming the CT file (hu, the same mu_water), the very imager of the in-process rows (%.17g)
+//     and K poses of tiny different translations; its one-pose EXR is checked against the in-process
+//     render (equal to float32 rounding). plastimatch: `plastimatch drr` asked for K images in one process
+//     (gantry form, plastimatch.h run_plastimatch_views), its image 0 checked against the single view.
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 #include <unistd.h>
@@ -23,7 +31,9 @@
 #include <cstdint>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <limits>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <utility>
@@ -34,8 +44,10 @@
 #include "app/bench/plot.h"
 #include "app/commands.h"
 #include "core/error.h"
+#include "core/image.h"
 #include "core/imaging_model.h"
 #include "core/progress.h"
+#include "core/scene.h"
 #include "core/volume.h"
 #include "reference/exact_caster.h"
 #include "reference/oracle/siddon.h"
@@ -62,6 +74,20 @@ constexpr int kMaxReferenceSide = 128;
 // Pixels whose reference is below this fraction of the image maximum are left out of
 // the relative errors: they are rays grazing air, where |x - ref| / ref divides by ~0.
 constexpr double kSignificantFraction = 1e-3;
+// Whole-process runs: pose k of ours is translated by k * kWholePoseStepMm along x (so that no two
+// images are the same request; pose 0 is the identity of the in-process rows), and plastimatch's image
+// k is k * kWholeGantryStepDeg further round: both "nearly the same view", with the same rays' cost.
+constexpr double kWholePoseStepMm = 1e-3;
+constexpr double kWholeGantryStepDeg = 1e-4;
+// plastimatch's gantry-form image 0 against its -n/--vup image, and its camera against our imager:
+// beyond these the gantry form is not the benchmarked view. Not bit-equal: -y pi/2 in float moves the
+// source ~4e-5 mm, which is enough to flip the voxel plastimatch drops at the end of a few rays (seen:
+// abdomen max 4e-6 of the image maximum, chest 65 of 65536 pixels at N = 256 off by up to 6e-3 of it,
+// median 7e-8), so the median relative difference and the share of pixels off by more than 1e-4 of the
+// maximum are bounded, not the maximum (which is reported).
+constexpr double kWholeImage0MedianTolerance = 1e-5;
+constexpr double kWholeImage0OffShare = 0.01;
+constexpr double kWholeGeometryToleranceMm = 1e-2;
 
 struct BenchOptions {
   std::string data;
@@ -70,8 +96,11 @@ struct BenchOptions {
   bool median = false;  // summarise the repeats by their median instead of their minimum
   std::string out = "out/bench";
   bool no_plastimatch = false;
-  int reference_stride = 0;  // 0: automatic
-  std::string plastimatch;   // empty: searched on PATH
+  int reference_stride = 0;        // 0: automatic
+  std::string plastimatch;         // empty: searched on PATH
+  bool no_whole = false;           // skip the whole-process runs
+  int whole_poses = 8;             // K of the whole-process runs
+  std::vector<std::string> paths;  // ExactCaster paths to time (empty: every supported one)
 };
 
 // "abdomen_pelvis_ct_3mm.nii.gz" -> "abdomen" (plot labels, progress).
@@ -136,13 +165,21 @@ struct Row {
   int stride = 1;
   int64_t peak_rss = 0, volume_bytes = 0, image_bytes = 0;
   double io_s = std::numeric_limits<double>::quiet_NaN();
+  // Whole-process runs (NaN / 0: not run for this row): T(1), T(K), K, per image = (T(K) - T(1)) / (K - 1).
+  double whole_t1_s = std::numeric_limits<double>::quiet_NaN();
+  double whole_tk_s = std::numeric_limits<double>::quiet_NaN();
+  int whole_k = 0;
+  double whole_per_image_s = std::numeric_limits<double>::quiet_NaN();
+  double whole_speedup = std::numeric_limits<double>::quiet_NaN();  // plastimatch exact's / this row's
+  double whole_vs_in_process() const { return whole_per_image_s / time_s; }
 };
 
 Csv csv_table(const std::vector<Row>& rows) {
   Csv csv(
       "ct,n,renderer,time_s,rays,rays_per_s,voxel_steps,voxel_steps_per_s,speedup_vs_plastimatch_exact,"
       "max_rel,median_rel,rms_rel,ref_pixels,ref_significant_pixels,reference_stride,peak_rss_bytes,"
-      "volume_bytes,image_bytes,plastimatch_io_s");
+      "volume_bytes,image_bytes,plastimatch_io_s,in_process_s,whole_process_per_image_s,whole_vs_in_process,"
+      "whole_speedup_vs_plastimatch,whole_process_1_image_s,whole_process_k_images_s,whole_process_k");
   for (const Row& r : rows) {
     const bool steps = r.voxel_steps >= 0;
     csv.cell(r.ct).cell(r.n).cell(r.renderer_id).number(r.time_s).cell(r.rays).number(r.rays / r.time_s);
@@ -159,27 +196,38 @@ Csv csv_table(const std::vector<Row>& rows) {
         .cell(r.peak_rss >= 0 ? std::to_string(r.peak_rss) : std::string())
         .cell(r.volume_bytes)
         .cell(r.image_bytes)
-        .number(r.io_s);
+        .number(r.io_s)
+        .number(r.time_s)
+        .number(r.whole_per_image_s)
+        .number(r.whole_vs_in_process())
+        .number(r.whole_speedup)
+        .number(r.whole_t1_s)
+        .number(r.whole_tk_s)
+        .cell(r.whole_k > 0 ? std::to_string(r.whole_k) : std::string());
     csv.end_row();
   }
   return csv;
 }
 
 void print_table(const std::vector<Row>& rows) {
-  std::printf("%-22s %5s  %-20s %9s %10s %10s %8s %10s %10s %10s\n", "ct", "N", "renderer", "time_s",
-              "rays/s", "vsteps/s", "speedup", "max_rel", "median_rel", "rms_rel");
+  std::printf("%-22s %5s  %-26s %9s %10s %10s %8s %10s %10s %10s %11s %8s %9s\n", "ct", "N", "renderer",
+              "in_proc_s", "rays/s", "vsteps/s", "speedup", "max_rel", "median_rel", "rms_rel", "whole_s/img",
+              "whole/in", "whole_spd");
   std::string last;
   for (const Row& r : rows) {
     const std::string block = r.ct + std::to_string(r.n);
     if (!last.empty() && block != last) std::printf("\n");
     last = block;
-    std::printf("%-22s %5d  %-20s %9.4f %10.3g %10s %8s ", r.ct.c_str(), r.n, r.renderer.c_str(), r.time_s,
+    std::printf("%-22s %5d  %-26s %9.4f %10.3g %10s %8s ", r.ct.c_str(), r.n, r.renderer.c_str(), r.time_s,
                 r.rays / r.time_s, r.voxel_steps >= 0 ? fmt("%.3g", r.voxel_steps / r.time_s).c_str() : "-",
                 std::isfinite(r.speedup) ? fmt("%.2f", r.speedup).c_str() : "-");
     if (r.is_reference)
-      std::printf("%10s %10s %10s\n", "(ref)", "(ref)", "(ref)");
+      std::printf("%10s %10s %10s", "(ref)", "(ref)", "(ref)");
     else
-      std::printf("%10.3g %10.3g %10.3g\n", r.err.max_rel, r.err.median_rel, r.err.rms_rel);
+      std::printf("%10.3g %10.3g %10.3g", r.err.max_rel, r.err.median_rel, r.err.rms_rel);
+    std::printf(" %11s %8s %9s\n", bench::fmt_or_dash("%.4f", r.whole_per_image_s).c_str(),
+                bench::fmt_or_dash("%.2f", r.whole_vs_in_process()).c_str(),
+                bench::fmt_or_dash("%.2f", r.whole_speedup).c_str());
   }
 }
 
@@ -208,15 +256,26 @@ struct ExactBench {
   const Common& common;
   fs::path data_dir, out_dir;
   bench::PlastimatchPeer peer;
-  std::optional<bench::ScratchDir> scratch;  // plastimatch's files, when it is run
+  std::optional<bench::ScratchDir> scratch;  // plastimatch's and the whole-process runs' files
   bool rss_windows = false;                  // every peak-RSS window could be reset
   int64_t rss_start = 0;
   std::vector<std::pair<std::string, int64_t>> load_peaks;  // per CT: reading + preparing
   double max_geometry_mm = 0;                               // derived imagers vs the requested view
   const Pose pose;                                          // identity: world = CT frame
   std::vector<Case> cases;
+  ExactCaster::Path default_path = ExactCaster::Path::scalar;  // the path of the "ours (exact)" rows
+  bool default_skip = true;           // its empty-space skipping (as a new caster has it: DRRLAB_EXACT_SKIP)
+  double empty_bricks[2] = {-1, -1};  // per CT (kSharedCts order): the share of empty bricks
+  std::vector<ExactCaster::Path> paths;                 // the other paths timed (--paths)
+  fs::path self_exe;                                    // this executable (whole-process runs)
+  double whole_exr_max_abs = 0, whole_exr_max_rel = 0;  // ours: 1-pose EXR vs the in-process render
+  // plastimatch: gantry form vs -n/--vup (image 0: max |a - b| / max |b|, share of pixels off by more
+  // than 1e-4 of the maximum, median relative difference; camera distance)
+  double whole_pm_image0_rel = 0, whole_pm_image0_share = 0, whole_pm_image0_median = 0;
+  double whole_pm_geometry_mm = 0;
 
   bool with_peer() const { return peer.found(); }
+  bool with_whole() const { return !opt.no_whole; }
   // Starts a new peak-RSS window; remembers whether every one could be.
   void new_rss_window() { rss_windows = reset_peak_rss() && rss_windows; }
 };
@@ -263,24 +322,34 @@ void adopt_plastimatch_geometry(ExactBench& b, Case& c, const bench::Plastimatch
   c.pm_exact_s = pm_exact.total_s;
 }
 
+// --repeat renders of the case, each into a fresh image (the previous one released first, so that two
+// never coexist) with only the call timed, in a new peak-RSS window (the renders on top of what is
+// resident: the volume): the times, the last image, its rays and voxel steps.
+struct FreshRenders {
+  std::vector<double> times;
+  Image image;
+  int64_t rays = 0, steps = 0;
+};
+FreshRenders time_fresh_renders(ExactBench& b, const ExactCaster& caster, const Case& c) {
+  FreshRenders f;
+  b.new_rss_window();
+  for (int k = 0; k < b.opt.repeat; ++k) {
+    f.image = Image();
+    RenderStats stats;
+    f.times.push_back(time_call([&] { f.image = caster.render(c.imager, b.pose, RenderRequest{}, &stats); }));
+    f.rays = stats.rays;
+    f.steps = stats.voxel_steps;
+  }
+  return f;
+}
+
 // Ours: only the render call is timed; the previous image is released first so that two
 // never coexist. Then the same renders into the one image kept from the last
 // (Renderer::render_into), as a batch or registration loop renders: the fresh output
 // buffer's page faults (about 10 us per 4 KiB on these virtual machines) are then not part
 // of the time. Same pixels. Appends both rows (and their samples) to `c`; returns our U.
 std::vector<double> measure_ours(ExactBench& b, const ExactCaster& caster, Case& c, int64_t volume_bytes) {
-  std::vector<double> times;
-  int64_t rays = 0, steps = 0;
-  Image image;
-  // This row's peak: the renders, on top of what is resident (the volume).
-  b.new_rss_window();
-  for (int k = 0; k < b.opt.repeat; ++k) {
-    image = Image();
-    RenderStats stats;
-    times.push_back(time_call([&] { image = caster.render(c.imager, b.pose, RenderRequest{}, &stats); }));
-    rays = stats.rays;
-    steps = stats.voxel_steps;
-  }
+  auto [times, image, rays, steps] = time_fresh_renders(b, caster, c);
   Row r;
   r.ct = c.name;
   r.ct_short = c.short_name;
@@ -310,6 +379,206 @@ std::vector<double> measure_ours(ExactBench& b, const ExactCaster& caster, Case&
   c.sampled.push_back(c.sampled.back());
   c.rows.push_back(reused);
   return ours;
+}
+
+// The same as the "ours (exact)" row (fresh image per render, only the call timed) for the caster as
+// it is now set (another path, or no skipping), appended with its samples. Every path and the skipping
+// are meant to give the same bits: a difference is reported on stderr, its errors are in the row.
+void measure_variant(ExactBench& b, const ExactCaster& caster, Case& c, const std::vector<double>& ours,
+                     const std::string& label, const std::string& id) {
+  const auto [times, image, rays, steps] = time_fresh_renders(b, caster, c);
+  Row r = c.rows.front();
+  r.renderer = label;
+  r.renderer_id = id;
+  r.time_s = summarise_times(times, b.opt.median);
+  r.rays = rays;
+  r.voxel_steps = steps;
+  r.peak_rss = peak_rss_bytes();
+  const std::vector<double>& U = image.channel("U");
+  double max_diff = 0;
+  int64_t differing = 0;
+  for (size_t i = 0; i < U.size() && i < ours.size(); ++i)
+    if (U[i] != ours[i]) {
+      ++differing;
+      max_diff = std::max(max_diff, std::abs(U[i] - ours[i]));
+    }
+  if (differing > 0)
+    std::fprintf(stderr,
+                 "drrlab: warning: %s N=%d: %s differs from ours (exact) in %lld pixels (max abs %.3g); "
+                 "the paths are meant to give the same bits\n",
+                 c.name.c_str(), c.n, label.c_str(), static_cast<long long>(differing), max_diff);
+  c.sampled.push_back(sample(U, c.pixels));
+  c.rows.push_back(r);
+}
+
+// The per-path rows (b.paths) and the row of the other skipping choice (on the default path); the
+// caster is left as it was.
+void measure_paths(ExactBench& b, ExactCaster& caster, Case& c, const std::vector<double>& ours) {
+  for (ExactCaster::Path p : b.paths) {
+    caster.set_path(p);
+    measure_variant(b, caster, c, ours, std::string("ours (exact, ") + ExactCaster::path_name(p) + ")",
+                    std::string("ours_") + ExactCaster::path_name(p));
+  }
+  // The other side of the empty-space skipping (a new caster chooses it by the share of empty bricks).
+  caster.set_path(b.default_path);
+  caster.set_skip_empty(!b.default_skip);
+  measure_variant(b, caster, c, ours, b.default_skip ? "ours (exact, no skipping)" : "ours (exact, skipping)",
+                  b.default_skip ? "ours_no_skip" : "ours_skip");
+  caster.set_skip_empty(b.default_skip);
+}
+
+// ---------------------------------------------------------------------------------
+// Whole-process runs
+// ---------------------------------------------------------------------------------
+
+struct WholeTimes {
+  double t1 = std::numeric_limits<double>::quiet_NaN(), tk = std::numeric_limits<double>::quiet_NaN();
+  int k = 0;
+  double per_image() const { return (tk - t1) / (k - 1); }
+};
+
+void set_whole(Row& r, const WholeTimes& w) {
+  r.whole_t1_s = w.t1;
+  r.whole_tk_s = w.tk;
+  r.whole_k = w.k;
+  r.whole_per_image_s = w.per_image();
+}
+
+std::string json_number(double x) { return fmt("%.17g", x); }
+std::string json_vec3(const Vec3& v) {
+  return "[" + json_number(v[0]) + ", " + json_number(v[1]) + ", " + json_number(v[2]) + "]";
+}
+
+// A scene-v1 file: the CT `ct` (hu, the bench's mu_water: the same mu as bench::read_ct_mu), the
+// imager `im` (every number %.17g), `count` poses (pose k translated by k * kWholePoseStepMm in x),
+// method exact, output `exr` with the default compression.
+void write_whole_scene(const fs::path& path, const fs::path& ct, const Imager& im, int count,
+                       const fs::path& exr) {
+  std::string s = "{\n  \"scene\": \"drrlab-1\",\n";
+  s += "  \"volume\": { \"file\": " + nlohmann::json(ct.string()).dump() + " },\n";
+  s += "  \"attenuation\": { \"model\": \"hu\", \"mu_water\": " + json_number(bench::kMuWaterPerMm) + " },\n";
+  s += "  \"imagers\": [\n    { \"name\": \"ap\",\n      \"source\": " + json_vec3(im.source_w_mm) + ",\n";
+  s += "      \"detector\": { \"center\": " + json_vec3(im.center_w_mm) + ",\n";
+  s += "                    \"u\": " + json_vec3(im.u_w) + ", \"v\": " + json_vec3(im.v_w) + ",\n";
+  s += "                    \"pixels\": [" + std::to_string(im.cols) + ", " + std::to_string(im.rows) +
+       "], \"spacing\": [" + json_number(im.du_mm) + ", " + json_number(im.dv_mm) + "] } }\n  ],\n";
+  s += "  \"poses\": [\n";
+  for (int k = 0; k < count; ++k)
+    s += "    { \"parameterization\": \"euler\", \"values\": [" + json_number(k * kWholePoseStepMm) +
+         ", 0, 0, 0, 0, 0] }" + (k + 1 < count ? ",\n" : "\n");
+  s += "  ],\n  \"render\": { \"method\": \"exact\", \"derivatives\": false },\n";
+  s += "  \"output\": { \"path\": " + nlohmann::json(exr.string()).dump() + " }\n}\n";
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  out << s;
+  out.close();
+  if (!out) fail(path.string(), "cannot write the whole-process scene");
+}
+
+// The one-pose run's EXR against the in-process render: equal to float32 rounding, else the
+// scene does not give the bench's mu or rays.
+void check_whole_exr(ExactBench& b, const Case& c, const fs::path& exr, const std::vector<double>& ours) {
+  const std::vector<ExrPart> parts = read_exr(exr);
+  const ExrPart* part = nullptr;
+  for (const ExrPart& p : parts)
+    if (p.name == "ap") part = &p;
+  if (!part) fail(exr.string(), "no part \"ap\" in the whole-process run's image");
+  if (part->image.width != c.n || part->image.height != c.n)
+    fail(exr.string(), "whole-process image is " + std::to_string(part->image.width) + " x " +
+                           std::to_string(part->image.height) + ", expected " + std::to_string(c.n) + " x " +
+                           std::to_string(c.n));
+  const std::vector<double>& U = part->image.channel("U");
+  double max_abs = 0, max_rel = 0;
+  for (size_t i = 0; i < U.size(); ++i) {
+    const double d = std::abs(U[i] - ours[i]);
+    max_abs = std::max(max_abs, d);
+    if (ours[i] != 0) max_rel = std::max(max_rel, d / std::abs(ours[i]));
+    // Rounding a double to float32 moves it by at most 2^-24 of itself (normal range).
+    if (d > 0x1p-23 * std::abs(ours[i]) + 1e-37)
+      fail(exr.string(), fmt("U differs from the in-process render by %.3g", d) + " at pixel " +
+                             std::to_string(i) +
+                             " (more than float32 rounding): the scene does not give the bench's mu or rays");
+  }
+  b.whole_exr_max_abs = std::max(b.whole_exr_max_abs, max_abs);
+  b.whole_exr_max_rel = std::max(b.whole_exr_max_rel, max_rel);
+}
+
+// Ours as whole processes: `this-executable -q [--threads T] drr SCENE.json` for 1 and K poses.
+WholeTimes measure_whole_ours(ExactBench& b, const Case& c, const std::vector<double>& ours) {
+  WholeTimes w;
+  w.k = b.opt.whole_poses;
+  const fs::path dir = b.scratch->path();
+  const fs::path ct = fs::absolute(b.data_dir / c.file);
+  for (const int count : {1, w.k}) {
+    const std::string tag = "whole_" + c.name + "_" + std::to_string(c.n) + "_" + std::to_string(count);
+    const fs::path scene = dir / (tag + ".json"), exr = dir / (tag + ".exr"), log = dir / (tag + ".log");
+    write_whole_scene(scene, ct, c.imager, count, exr);
+    std::vector<std::string> argv{b.self_exe.string(), "-q"};
+    if (b.common.threads > 0) argv.insert(argv.end(), {"--threads", std::to_string(b.common.threads)});
+    argv.insert(argv.end(), {"drr", scene.string()});
+    std::vector<double> times;
+    for (int r = 0; r < b.opt.repeat; ++r) {
+      times.push_back(
+          bench::run_process_timed(argv, log, {}, "drrlab drr (whole-process run of " + tag + ")"));
+      std::error_code ec;
+      for (int p = 0; p < count; ++p) {
+        const fs::path f = output_path_for_pose(exr, static_cast<size_t>(p), static_cast<size_t>(count));
+        if (!fs::is_regular_file(f, ec))
+          fail(f.string(), "the whole-process run wrote no such image (" + std::to_string(count) + " poses)");
+      }
+      if (count == 1 && r == 0) check_whole_exr(b, c, exr, ours);
+      for (int p = 0; p < count; ++p)
+        fs::remove(output_path_for_pose(exr, static_cast<size_t>(p), static_cast<size_t>(count)), ec);
+    }
+    std::error_code ec;
+    fs::remove(scene, ec);
+    fs::remove(log, ec);
+    (count == 1 ? w.t1 : w.tk) = summarise_times(times, b.opt.median);
+  }
+  return w;
+}
+
+// plastimatch exact as whole processes of 1 and K images (gantry form), image 0 and its camera
+// checked against the in-process (-n/--vup) run.
+WholeTimes measure_whole_plastimatch(ExactBench& b, const Case& c, const bench::PlastimatchRun& pm_exact,
+                                     const Vec3& iso, const fs::path& mha) {
+  WholeTimes w;
+  w.k = b.opt.whole_poses;
+  const std::vector<double> single = bench::load_plastimatch_image(pm_exact.pfm, c.n);
+  double single_max = 0;
+  for (double v : single) single_max = std::max(single_max, std::abs(v));
+  for (const int count : {1, w.k}) {
+    const bench::PlastimatchViewsRun run =
+        bench::run_plastimatch_views(b.peer.exe, "exact", c.n, iso, mha, b.scratch->path(), count,
+                                     kWholeGantryStepDeg, b.opt.repeat, b.common.threads, b.opt.median);
+    const std::string ctx = c.name + " N=" + std::to_string(c.n) + ": plastimatch gantry-form image 0 of " +
+                            std::to_string(count);
+    const Imager im = bench::imager_from_projection(run.projection0, c.n, c.n, ctx);
+    const double d_mm = bench::imager_distance_mm(im, c.imager);
+    if (d_mm > kWholeGeometryToleranceMm)
+      fail(ctx, fmt("its camera is %.3g mm away from the -n/--vup view", d_mm));
+    const std::vector<double> U = bench::load_plastimatch_image(run.pfm0, c.n);
+    double max_diff = 0;
+    int64_t off = 0;
+    for (size_t i = 0; i < U.size(); ++i) {
+      max_diff = std::max(max_diff, std::abs(U[i] - single[i]));
+      if (std::abs(U[i] - single[i]) > 1e-4 * single_max) ++off;
+    }
+    const double rel = single_max > 0 ? max_diff / single_max : max_diff;
+    const double share = static_cast<double>(off) / static_cast<double>(U.size());
+    const double med = median_relative_difference(U, single);
+    if (!(med <= kWholeImage0MedianTolerance) || !(share <= kWholeImage0OffShare))
+      fail(ctx, fmt("differs from the -n/--vup image: median relative difference %.3g", med) +
+                    fmt(", %.3g of the pixels off by more than 1e-4 of its maximum", share));
+    b.whole_pm_image0_rel = std::max(b.whole_pm_image0_rel, rel);
+    b.whole_pm_image0_share = std::max(b.whole_pm_image0_share, share);
+    b.whole_pm_image0_median = std::max(b.whole_pm_image0_median, med);
+    b.whole_pm_geometry_mm = std::max(b.whole_pm_geometry_mm, d_mm);
+    std::error_code ec;
+    fs::remove(run.pfm0, ec);
+    fs::remove(fs::path(run.pfm0).replace_extension(".txt"), ec);
+    (count == 1 ? w.t1 : w.tk) = run.wall_s;
+  }
+  return w;
 }
 
 // plastimatch uniform, then both plastimatch images sampled and their rows (after ours,
@@ -353,7 +622,7 @@ void add_plastimatch_rows(ExactBench& b, Case& c, const bench::PlastimatchRun& p
 
 // Phase 1 for one size of one CT: plastimatch exact first (our imager is derived from its
 // projection file), ours, then plastimatch uniform.
-Case measure_case(ExactBench& b, const ExactCaster& caster, const char* file, int n, const Vec3& iso,
+Case measure_case(ExactBench& b, ExactCaster& caster, const char* file, int n, const Vec3& iso,
                   const fs::path& mha, int64_t volume_bytes) {
   Case c = new_case(b.opt, file, n, iso);
   bench::PlastimatchRun pm_exact;
@@ -363,7 +632,22 @@ Case measure_case(ExactBench& b, const ExactCaster& caster, const char* file, in
     adopt_plastimatch_geometry(b, c, pm_exact, iso);
   }
   const std::vector<double> ours = measure_ours(b, caster, c, volume_bytes);
+  measure_paths(b, caster, c, ours);
   if (b.with_peer()) add_plastimatch_rows(b, c, pm_exact, iso, mha, ours);
+  if (b.with_whole()) {
+    Row* ours_row = nullptr;
+    Row* pm_row = nullptr;
+    for (Row& r : c.rows) {
+      if (r.renderer_id == "ours") ours_row = &r;
+      if (r.renderer_id == "plastimatch_exact") pm_row = &r;
+    }
+    set_whole(*ours_row, measure_whole_ours(b, c, ours));
+    if (pm_row) {
+      set_whole(*pm_row, measure_whole_plastimatch(b, c, pm_exact, iso, mha));
+      ours_row->whole_speedup = pm_row->whole_per_image_s / ours_row->whole_per_image_s;
+      pm_row->whole_speedup = 1.0;
+    }
+  }
   return c;
 }
 
@@ -379,7 +663,10 @@ void measure_ct(ExactBench& b, const char* file) {
     mha = b.scratch->path() / (bench::ct_name(file) + "_mu.mha");
     bench::write_identity_mha(mha, mu, bench::identity_reindex(mu));
   }
-  const ExactCaster caster(mu);
+  ExactCaster caster(mu);  // as a new caster is: the default path and skipping (DRRLAB_EXACT_*)
+  b.default_path = caster.path();
+  b.default_skip = caster.skip_empty();
+  b.empty_bricks[b.empty_bricks[0] < 0 ? 0 : 1] = caster.empty_brick_fraction();
   b.load_peaks.emplace_back(bench::ct_name(file), peak_rss_bytes());
   for (int n : b.opt.sizes) b.cases.push_back(measure_case(b, caster, file, n, iso, mha, volume_bytes));
   if (b.with_peer()) {
@@ -423,6 +710,12 @@ Row reference_row(const Case& c, double ref_time) {
   q.err = ErrorStats();
   q.image_bytes = q.rays * static_cast<int64_t>(sizeof(double));
   q.peak_rss = peak_rss_bytes();
+  const Row none;  // not run as whole processes
+  q.whole_t1_s = none.whole_t1_s;
+  q.whole_tk_s = none.whole_tk_s;
+  q.whole_k = none.whole_k;
+  q.whole_per_image_s = none.whole_per_image_s;
+  q.whole_speedup = none.whole_speedup;
   return q;
 }
 
@@ -463,9 +756,37 @@ void print_report_header(const ExactBench& b) {
     std::printf("%s\n", b.peer.note.c_str());
   else
     std::printf(
-        "plastimatch: %s (%s); time_s = its \"Total time\" (render + writing its image, not reading the "
-        "volume); speedup = plastimatch exact time / row time\n",
+        "plastimatch: %s (%s); in_proc_s (CSV time_s, in_process_s) = its \"Total time\" (render + writing "
+        "its image, not reading the volume), ours: the render call; speedup = plastimatch exact in_proc_s / "
+        "row in_proc_s\n",
         b.peer.exe.c_str(), bench::plastimatch_version(b.peer.exe).c_str());
+  std::printf(
+      "ours (exact): the default path %s, empty-space skipping as a new caster chooses it (on for a CT with "
+      ">= %.0f%% empty bricks: abdomen %.1f%%, chest %.1f%%); rows \"ours (exact, PATH)\" time the other "
+      "paths (--paths), \"ours (exact, skipping)\" / \"no skipping\" the other choice on the default path\n",
+      ExactCaster::path_name(b.default_path), 100 * ExactCaster::kAutoSkipFraction, 100 * b.empty_bricks[0],
+      100 * b.empty_bricks[1]);
+  if (b.with_whole()) {
+    std::printf(
+        "whole process: whole_s/img = (T(K) - T(1)) / (K - 1), K = %d, T(N) the wall time from spawning to "
+        "reaping one process that renders N images (%s of %d run(s)); whole/in = that / in_proc_s; "
+        "whole_spd = plastimatch exact's whole_s/img / ours\n",
+        b.opt.whole_poses, b.opt.median ? "median" : "minimum", b.opt.repeat);
+    std::printf(
+        "  ours: %s -q drr SCENE.json (the CT file, attenuation hu mu_water %.17g, the same imager in "
+        "%%.17g, pose k = translation k * %g mm in x, method exact, default output compression); its 1-pose "
+        "EXR equals the in-process render to float32 rounding (max abs diff %.3g, max rel %.3g)\n",
+        b.self_exe.c_str(), bench::kMuWaterPerMm, kWholePoseStepMm, b.whole_exr_max_abs, b.whole_exr_max_rel);
+    if (b.with_peer())
+      std::printf(
+          "  plastimatch: drr -i exact in one process of N images via its gantry form (it ignores -a with "
+          "-n/--vup): -y pi/2 (1.9.4 reads it in radians) -N %g (degrees) -a N on the re-indexed mu MHA; "
+          "image 0 vs the -n/--vup image: median rel diff %.2g, %.2g%% of pixels off by > 1e-4 of the "
+          "maximum (up to %.2g of it: rays whose dropped last voxel flips); its camera within %.2g mm of our "
+          "imager\n",
+          kWholeGantryStepDeg, b.whole_pm_image0_median, 100 * b.whole_pm_image0_share, b.whole_pm_image0_rel,
+          b.whole_pm_geometry_mm);
+  }
   if (b.with_peer())
     std::printf(
         "geometry: our imager is derived from plastimatch's projection-matrix files; it lies within %.2g mm "
@@ -496,6 +817,18 @@ void print_memory(const ExactBench& b, const std::vector<Row>& rows) {
           mib(r.volume_bytes), mib(r.image_bytes), mib(r.volume_bytes + r.image_bytes));
 }
 
+void print_whole(const ExactBench& b, const std::vector<Row>& rows) {
+  if (!b.with_whole()) return;
+  std::printf("\nwhole process (wall time of one process: T(1) image, T(K) images, K = %d):\n",
+              b.opt.whole_poses);
+  std::printf("  %-22s %5s  %-20s %9s %9s %11s %9s\n", "ct", "N", "renderer", "T(1)_s", "T(K)_s",
+              "whole_s/img", "in_proc_s");
+  for (const Row& r : rows)
+    if (r.whole_k > 0)
+      std::printf("  %-22s %5d  %-20s %9.3f %9.3f %11.4f %9.4f\n", r.ct.c_str(), r.n, r.renderer.c_str(),
+                  r.whole_t1_s, r.whole_tk_s, r.whole_per_image_s, r.time_s);
+}
+
 void write_error_plot(const fs::path& png, const std::vector<Row>& rows) {
   std::vector<Series> series;
   for (const char* id : {"ours", "ours_reused", "plastimatch_exact", "plastimatch_uniform"}) {
@@ -513,6 +846,27 @@ void write_error_plot(const fs::path& png, const std::vector<Row>& rows) {
                  "max relative error vs long-double Siddon", series, true, true);
 }
 
+// --paths: the named paths (each must be supported), else every supported one; less the default
+// path, whose rows are "ours (exact)".
+std::vector<ExactCaster::Path> chosen_paths(const std::vector<std::string>& names,
+                                            ExactCaster::Path default_path) {
+  std::vector<ExactCaster::Path> wanted;
+  if (names.empty()) {
+    for (ExactCaster::Path p :
+         {ExactCaster::Path::scalar, ExactCaster::Path::avx2, ExactCaster::Path::avx512})
+      if (ExactCaster::path_supported(p)) wanted.push_back(p);
+  } else {
+    for (const std::string& name : names) {
+      const ExactCaster::Path p = ExactCaster::parse_path(name, "--paths");
+      if (!ExactCaster::path_supported(p))
+        fail("--paths", "path \"" + name + "\" is not supported by this build or CPU");
+      if (std::find(wanted.begin(), wanted.end(), p) == wanted.end()) wanted.push_back(p);
+    }
+  }
+  std::erase(wanted, default_path);
+  return wanted;
+}
+
 void run_bench_exact(const BenchOptions& opt, const Common& common) {
   const auto guard = apply_common(common);
   const auto start = bench::Clock::now();
@@ -520,9 +874,13 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
   b.data_dir = bench::data_folder(opt.data);
   check_options(opt, b.data_dir);
   b.peer = bench::locate_plastimatch(opt.no_plastimatch, opt.plastimatch);
+  b.default_path = ExactCaster::default_path();
+  b.paths = chosen_paths(opt.paths, b.default_path);
+  if (b.with_whole()) b.self_exe = bench::self_executable();
   b.out_dir = opt.out;
   bench::make_output_folder(b.out_dir);
-  if (b.with_peer()) b.scratch.emplace(b.out_dir / ("tmp-plastimatch-" + std::to_string(getpid())));
+  if (b.with_peer() || b.with_whole())
+    b.scratch.emplace(b.out_dir / ("tmp-bench-exact-" + std::to_string(getpid())));
 
   b.rss_windows = reset_peak_rss();
   b.rss_start = peak_rss_bytes();
@@ -533,6 +891,7 @@ void run_bench_exact(const BenchOptions& opt, const Common& common) {
 
   print_report_header(b);
   print_table(rows);
+  print_whole(b, rows);
   print_memory(b, rows);
   const fs::path csv = b.out_dir / "bench_exact.csv";
   csv_table(rows).write(csv);
@@ -561,6 +920,18 @@ void add_bench_command(CLI::App& app, Common& common) {
       ->capture_default_str();
   exact->add_option("--out", opt->out, "output folder (CSV, PNG, scratch)")->capture_default_str();
   exact->add_flag("--no-plastimatch", opt->no_plastimatch, "do not run plastimatch");
+  exact->add_flag("--no-whole", opt->no_whole,
+                  "skip the whole-process runs (drrlab drr and plastimatch drr as separate processes)");
+  exact
+      ->add_option("--whole-poses", opt->whole_poses,
+                   "K: the whole-process runs render 1 and K images; per image = (T(K) - T(1)) / (K - 1)")
+      ->check(CLI::Range(2, 1000))
+      ->capture_default_str();
+  exact
+      ->add_option("--paths", opt->paths,
+                   "exact-caster code paths to time besides the default one (scalar, avx2, avx512; comma "
+                   "separated; default: every one this build and CPU run)")
+      ->delimiter(',');
   exact->add_option("--plastimatch", opt->plastimatch, "plastimatch executable (default: found on PATH)");
   exact
       ->add_option("--reference-stride", opt->reference_stride,

@@ -1,6 +1,7 @@
 // drrlab bench exact: plastimatch as a peer renderer (app/bench/plastimatch.h).
 #include "app/bench/plastimatch.h"
 
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -328,8 +329,11 @@ PlastimatchRun run_plastimatch(const fs::path& exe, const std::string& algorithm
     std::error_code ec;
     if (fs::exists(log_path, ec)) log = read_text_file(log_path);
     if (rc != 0) {
-      const std::string tail = log.size() > 600 ? log.substr(log.size() - 600) : log;
-      fail("plastimatch", "exit status " + std::to_string(rc) + " for: " + cmd + "\n" + tail);
+      const std::string last = last_log_line(log_path);
+      // std::system returns a wait status.
+      const int status = rc != -1 && WIFEXITED(rc) ? WEXITSTATUS(rc) : rc;
+      fail("plastimatch", "exit status " + std::to_string(status) + " for: " + cmd +
+                              (last.empty() ? std::string() : " (last output: " + last + ")"));
     }
     totals.push_back(parse_seconds(log, "Total time:", log_path.string()));
     ios.push_back(log.find("I/O time:") != std::string::npos
@@ -341,6 +345,61 @@ PlastimatchRun run_plastimatch(const fs::path& exe, const std::string& algorithm
 
   res.pfm = prefix.string() + "0000.pfm";
   res.projection = read_projection_file(prefix.string() + "0000.txt");
+  return res;
+}
+
+PlastimatchViewsRun run_plastimatch_views(const fs::path& exe, const std::string& algorithm, int n,
+                                          const Vec3& iso, const fs::path& mha, const fs::path& dir,
+                                          int count, double spacing_deg, int repeat, int threads,
+                                          bool use_median) {
+  const std::string tag = "views_" + algorithm + "_" + std::to_string(n) + "_" + std::to_string(count);
+  const fs::path prefix = dir / (tag + "_");
+  const fs::path log_path = dir / (tag + ".log");
+  auto image_file = [&](int k, const char* ext) {
+    char num[32];
+    std::snprintf(num, sizeof num, "%04d", k);
+    return fs::path(prefix.string() + num + ext);
+  };
+  auto remove_images = [&](int from) {
+    std::error_code ec;
+    for (int k = from; k <= count; ++k)
+      for (const char* ext : {".pfm", ".txt"}) fs::remove(image_file(k, ext), ec);
+  };
+  auto g = [](double x) { return fmt("%.17g", x); };
+  const double start_rad = 1.5707963267948966;  // pi / 2: the AP view (see plastimatch.h)
+  std::vector<std::string> argv{exe.string(), "drr",
+                                "-i",         algorithm,
+                                "-P",         "none",
+                                "-t",         "pfm",
+                                "-r",         std::to_string(n) + " " + std::to_string(n),
+                                "-z",         g(kApDetectorMm) + " " + g(kApDetectorMm),
+                                "-o",         g(iso[0]) + " " + g(iso[1]) + " " + g(iso[2]),
+                                "-y",         g(start_rad),
+                                "-N",         g(spacing_deg),
+                                "-a",         std::to_string(count),
+                                "--sad",      g(kApSourceToIsoMm),
+                                "--sid",      g(kApSourceToDetectorMm),
+                                "-O",         prefix.string(),
+                                mha.string()};
+  std::vector<std::string> env;
+  if (threads > 0) env.push_back("OMP_NUM_THREADS=" + std::to_string(threads));
+  std::vector<double> walls;
+  for (int r = 0; r < repeat; ++r) {
+    remove_images(0);
+    walls.push_back(run_process_timed(argv, log_path, env, "plastimatch"));
+    std::error_code ec;
+    int written = 0;
+    while (written <= count && fs::exists(image_file(written, ".pfm"), ec)) ++written;
+    if (written != count)
+      fail("plastimatch", "asked for " + std::to_string(count) + " images with -a " + std::to_string(count) +
+                              " (gantry form -y/-N) but it wrote " + std::to_string(written) + " (" +
+                              prefix.string() + "NNNN.pfm)");
+    remove_images(1);  // image 0 is read later
+  }
+  PlastimatchViewsRun res;
+  res.wall_s = summarise_times(walls, use_median);
+  res.pfm0 = image_file(0, ".pfm");
+  res.projection0 = read_projection_file(image_file(0, ".txt"));
   return res;
 }
 

@@ -98,6 +98,26 @@ PlastimatchRun run_plastimatch(const std::filesystem::path& exe, const std::stri
                                const Vec3& iso, const std::filesystem::path& mha,
                                const std::filesystem::path& dir, int repeat, int threads, bool use_median);
 
+// Whole-process runs: `plastimatch drr -i algorithm` rendering `count` images of (nearly) the AP
+// view in ONE process, wall-clocked from spawning it to its exit (process start, reading `mha`,
+// rendering, writing every image). plastimatch 1.9.4 writes a single image when -n/--vup are given,
+// whatever -a (num-angles) says, so the view is given in its gantry form instead: no -n/--vup (its
+// default vup, +z), -y the start angle - which 1.9.4 reads as RADIANS, while -N, the spacing, is
+// read in DEGREES (checked: -y 90 gave the normal of 90 rad, -y 0 -N 90 the normals of 0, 90 and 180
+// degrees) - and -a count. -y pi/2 is the AP view (the same projection-matrix normal as -n "0 -1 0";
+// pi/2 rounded to float puts the source ~4e-5 mm off), and image k is k * spacing_deg further round.
+struct PlastimatchViewsRun {
+  double wall_s = 0;           // summarised over the repeats
+  std::filesystem::path pfm0;  // image 0 of the last run (kept; the others are removed)
+  ProjectionFile projection0;  // its camera model
+};
+
+// `repeat` runs; each must write exactly `count` images (fails naming plastimatch otherwise).
+PlastimatchViewsRun run_plastimatch_views(const std::filesystem::path& exe, const std::string& algorithm,
+                                          int n, const Vec3& iso, const std::filesystem::path& mha,
+                                          const std::filesystem::path& dir, int count, double spacing_deg,
+                                          int repeat, int threads, bool use_median);
+
 // Our imager from plastimatch's camera model (checked: orthonormal rotation, diagonal
 // intrinsic matrix, P = K [R|t]); fails naming `ctx` otherwise.
 Imager imager_from_projection(const ProjectionFile& f, int cols, int rows, const std::string& ctx);
