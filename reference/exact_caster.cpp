@@ -563,6 +563,7 @@ struct Packet {
   alignas(32) int32_t lin[kLanes], la[kLanes], lb[kLanes], lc[kLanes];
 };
 
+#if DRRLAB_EXACT_AVX512  // x86-64: the packet paths
 // Lane l of a packet as the slab traversal sees it.
 SlabRay lane_ray(const Packet& p, int l, int major) {
   static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
@@ -615,7 +616,6 @@ void empty_lane(Packet& p, int l) {
   p.lin[l] = p.la[l] = p.lb[l] = p.lc[l] = 0;
 }
 
-#if DRRLAB_EXACT_AVX512
 // GCC 12's avx512fintrin.h trips -W(maybe-)uninitialized in _mm512_setzero_pd / _mm512_cvtps_pd.
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wuninitialized"
@@ -1282,12 +1282,12 @@ RayIntegral ExactCaster::integrate_grid(const Eigen::Vector3d& a_g, const Eigen:
 void ExactCaster::integrate_grid_packet(const Eigen::Vector3d& a_g, const Eigen::Vector3d* b_g,
                                         const double* length_w_mm, int count, RayIntegral* out) const {
   DRRLAB_CHECK(count >= 0 && count <= kPacketSize, "packet size");
-  const int64_t n[3] = {mu_.dims[0], mu_.dims[1], mu_.dims[2]};
-  const float* data = mu_.data.data();
   for (int l = 0; l < count; ++l) out[l] = RayIntegral{};
   if (count == 0) return;
 #if DRRLAB_EXACT_AVX512
   if (path_ != Path::scalar) {
+    const int64_t n[3] = {mu_.dims[0], mu_.dims[1], mu_.dims[2]};
+    const float* data = mu_.data.data();
     const BrickField field{{bricks_[0], bricks_[1], bricks_[2]}, occupied_.data()};
     alignas(64) double steps[kLanes], T[kLanes], sum[kLanes];
     Packet p;
