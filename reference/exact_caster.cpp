@@ -201,8 +201,11 @@ double traverse(const float* data, const Walk& w, double t, double t1) {
   return sum + static_cast<double>(data[lin]) * std::max(0.0, t1 - t);
 }
 
+// The axis order A, B, C of a ray whose major axis is A = 0, 1 or 2.
+constexpr int kAxisOrder[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
+
 // One ray ready to traverse: its walk, its exit parameter T (measured from the entry point)
-// and its major axis (0, 1 or 2: the axis order is (0, 1, 2), (1, 0, 2) or (2, 0, 1)).
+// and its major axis (0, 1 or 2: the axis order is kAxisOrder[major]).
 struct RaySetup {
   Walk w;
   double T = 0.0;
@@ -361,10 +364,10 @@ double slab_traverse(const float* data, const Walk& w, double T, const SlabRange
       w.lin + static_cast<int64_t>(g.m0) * la + static_cast<int64_t>(kb) * lb + static_cast<int64_t>(kc) * lc;
   double tb = kb < nb ? minor_crossing(kb, fb, db) : kInf;
   double tc = kc < nc ? minor_crossing(kc, fc, dc) : kInf;
-  double s0 = g.m0 > 0.0 ? std::max(0.0, fa + (g.m0 - 1.0) * da) : 0.0;
+  double s0 = g.m0 > 0.0 ? slab_end(g.m0 - 1.0, na, fa, da, T) : 0.0;
   double sum0 = 0.0, sum1 = 0.0, sum2 = 0.0;
   for (double m = g.m0; m <= g.m1; m += 1.0) {
-    const double s1 = m < na ? std::max(0.0, fa + m * da) : T;
+    const double s1 = slab_end(m, na, fa, da, T);
     const bool hb = tb < s1, hc = tc < s1;
     const double x = hb ? tb : s1, y = hc ? tc : s1;
     const bool bf = x <= y;
@@ -454,7 +457,7 @@ struct SlabRay {
 // #{q in [0, na) : slab_end(q) < t} (strict) or <= t: an estimate, then exact by monotonicity.
 inline double count_slabs(const SlabRay& r, double t, bool strict) {
   auto before = [&](double q) {
-    const double e = std::max(0.0, r.fa + q * r.da);
+    const double e = slab_end(q, r.na, r.fa, r.da, r.T);
     return strict ? e < t : e <= t;
   };
   double q = std::clamp(std::floor((t - r.fa) * r.ad_a) + 1.0, 0.0, r.na);
@@ -524,7 +527,7 @@ SlabRange skip_range(const BrickField& f, const SlabRay& r, const double e[3], c
   g.m1 = count_slabs(r, t_out, false);
   if (g.m1 < g.m0) return SlabRange{};
   if (g.m0 > 0.0) {
-    const double s0 = std::max(0.0, r.fa + (g.m0 - 1.0) * r.da);
+    const double s0 = slab_end(g.m0 - 1.0, r.na, r.fa, r.da, r.T);
     g.kb = count_minor(s0, r.nb, r.fb, r.db, r.ad_b);
     g.kc = count_minor(s0, r.nc, r.fc, r.dc, r.ad_c);
   }
@@ -532,8 +535,7 @@ SlabRange skip_range(const BrickField& f, const SlabRay& r, const double e[3], c
 }
 
 SlabRay slab_ray(const RaySetup& r) {
-  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
-  const int A = kAxes[r.major][0], B = kAxes[r.major][1], C = kAxes[r.major][2];
+  const int A = kAxisOrder[r.major][0], B = kAxisOrder[r.major][1], C = kAxisOrder[r.major][2];
   const Walk& w = r.w;
   return SlabRay{static_cast<double>(w.count[A]),
                  static_cast<double>(w.count[B]),
@@ -566,7 +568,6 @@ struct Packet {
 #if DRRLAB_EXACT_AVX512  // x86-64: the packet paths
 // Lane l of a packet as the slab traversal sees it.
 SlabRay lane_ray(const Packet& p, int l, int major) {
-  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
   return SlabRay{p.na[l],
                  p.nb[l],
                  p.nc[l],
@@ -577,9 +578,9 @@ SlabRay lane_ray(const Packet& p, int l, int major) {
                  p.db[l],
                  p.dc[l],
                  p.T[l],
-                 std::abs(p.d[kAxes[major][0]][l]),
-                 std::abs(p.d[kAxes[major][1]][l]),
-                 std::abs(p.d[kAxes[major][2]][l])};
+                 std::abs(p.d[kAxisOrder[major][0]][l]),
+                 std::abs(p.d[kAxisOrder[major][1]][l]),
+                 std::abs(p.d[kAxisOrder[major][2]][l])};
 }
 
 // Sets lane l's slab range (and moves its linear index to slab m0's first voxel).
@@ -1035,8 +1036,7 @@ unsigned setup_packet_avx2(const int64_t n[3], const Eigen::Vector3d& a_g, const
     if (majors[l] != M) return hit;
   }
   *major = M;
-  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
-  const int A = kAxes[M][0], B = kAxes[M][1], C = kAxes[M][2];
+  const int A = kAxisOrder[M][0], B = kAxisOrder[M][1], C = kAxisOrder[M][2];
   for (int l = 0; l < kLanes; ++l) {
     if (!((hit >> l) & 1u)) {
       empty_lane(p, l);
@@ -1220,8 +1220,7 @@ __attribute__((target("avx512f,avx512vl,avx512dq"))) unsigned setup_packet(
   else
     return ok;
   *major = M;
-  static constexpr int kAxes[3][3] = {{0, 1, 2}, {1, 0, 2}, {2, 0, 1}};
-  const int A = kAxes[M][0], B = kAxes[M][1], C = kAxes[M][2];
+  const int A = kAxisOrder[M][0], B = kAxisOrder[M][1], C = kAxisOrder[M][2];
   _mm512_store_pd(p.fa, _mm512_maskz_mov_pd(ok, first[A]));
   _mm512_store_pd(p.fb, _mm512_maskz_mov_pd(ok, first[B]));
   _mm512_store_pd(p.fc, _mm512_maskz_mov_pd(ok, first[C]));

@@ -18,11 +18,13 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <optional>
 #include <set>
 #include <stdexcept>
 #include <string_view>
 #include <system_error>
 #include <tuple>
+#include <type_traits>
 #include <utility>
 
 #include "core/atomic_file.h"
@@ -158,13 +160,13 @@ class StringRefAttribute : public Imf::Attribute {
   const std::string* value_;
 };
 
-// Encodes with `encode()` (which returns the bytes), then writes them atomically: the
-// destination is either the complete new file or untouched. Foreign exceptions (Iex, cv, std)
-// become a drrlab::Error naming `path`.
+// Encodes with `encode()` (which returns the bytes: a std::string, or a std::string_view of storage that
+// outlives the call), then writes them atomically: the destination is either the complete new file or
+// untouched. Foreign exceptions (Iex, cv, std) become a drrlab::Error naming `path`.
 template <class Encode>
 void write_encoded(const fs::path& path, const char* what, Encode&& encode) {
   check_output_folder(path);
-  std::string bytes;
+  std::decay_t<decltype(encode())> bytes{};
   try {
     bytes = encode();
   } catch (const Error&) {
@@ -302,37 +304,35 @@ void write_exr(const fs::path& path, const std::vector<ExrPart>& parts, ExrCompr
                    (16 + 4 * static_cast<size_t>(part.image.width) * part.image.channels.size());
   }
 
-  check_output_folder(path);
-  // Sized for the uncompressed file, so that the buffer is not regrown (a compressed file is smaller).
-  MemoryOStream stream(context, header_bytes + pixel_bytes + 4096);
-  try {
-    Imf::MultiPartOutputFile file(stream, headers.data(), static_cast<int>(headers.size()));
-    for (size_t p = 0; p < parts.size(); ++p) {
-      const Image& image = parts[p].image;
-      // Converted one part at a time so peak memory stays near one part's float copy; the buffer is the
-      // calling thread's, reused from file to file (a fresh one costs a page fault per 4 KiB).
-      thread_local std::vector<float> data;
-      const size_t n = pixel_count(image.width, image.height);
-      data.resize(n * image.channels.size());
-      Imf::FrameBuffer frame;
-      for (size_t c = 0; c < image.channels.size(); ++c) {
-        float* dst = data.data() + c * n;
-        const double* src = image.channels[c].data();
-        for (size_t i = 0; i < n; ++i) dst[i] = static_cast<float>(src[i]);
-        frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(dst), sizeof(float),
-                                                sizeof(float) * image.width));
+  std::optional<MemoryOStream> stream;  // the bytes, alive until they are written
+  write_encoded(path, "EXR", [&]() -> std::string_view {
+    // Sized for the uncompressed file, so that the buffer is not regrown (a compressed file is smaller).
+    stream.emplace(context, header_bytes + pixel_bytes + 4096);
+    {
+      Imf::MultiPartOutputFile file(*stream, headers.data(), static_cast<int>(headers.size()));
+      for (size_t p = 0; p < parts.size(); ++p) {
+        const Image& image = parts[p].image;
+        // Converted one part at a time so peak memory stays near one part's float copy; the buffer is the
+        // calling thread's, reused from file to file (a fresh one costs a page fault per 4 KiB).
+        thread_local std::vector<float> data;
+        const size_t n = pixel_count(image.width, image.height);
+        data.resize(n * image.channels.size());
+        Imf::FrameBuffer frame;
+        for (size_t c = 0; c < image.channels.size(); ++c) {
+          float* dst = data.data() + c * n;
+          const double* src = image.channels[c].data();
+          for (size_t i = 0; i < n; ++i) dst[i] = static_cast<float>(src[i]);
+          frame.insert(image.names[c], Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(dst), sizeof(float),
+                                                  sizeof(float) * image.width));
+        }
+        Imf::OutputPart out(file, static_cast<int>(p));
+        out.setFrameBuffer(frame);
+        out.writePixels(image.height);
+        if (data.size() > (size_t{16} << 20)) std::vector<float>().swap(data);  // keep no more than 64 MiB
       }
-      Imf::OutputPart out(file, static_cast<int>(p));
-      out.setFrameBuffer(frame);
-      out.writePixels(image.height);
-      if (data.size() > (size_t{16} << 20)) std::vector<float>().swap(data);  // keep no more than 64 MiB
-    }
-  } catch (const Error&) {  // the file object writes its offset tables when it goes (end of the try)
-    throw;
-  } catch (const std::exception& e) {  // Iex::BaseExc derives from it
-    fail(context, std::string("cannot write EXR: ") + one_line(e.what()));
-  }
-  write_file_atomically(path, stream.bytes(), "EXR");
+    }  // the file object writes its offset tables when it goes
+    return stream->bytes();
+  });
 }
 
 std::vector<ExrPart> read_exr(const fs::path& path) {

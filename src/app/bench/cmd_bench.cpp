@@ -18,10 +18,11 @@
 //     whole processes (unless --no-whole): T(N) = wall time from spawning to reaping one process that
 //     renders N images, for N = 1 and N = K (--whole-poses), and per image = (T(K) - T(1)) / (K - 1), which
 //     cancels the start and the reading of the volume. Ours: `drrlab -q drr SCENE.json` (this executable),
-//     the scene naming the CT file (hu, the same mu_water), the very imager of the in-process rows (%.17g)
-//     and K poses of tiny different translations; its one-pose EXR is checked against the in-process
-//     render (equal to float32 rounding). plastimatch: `plastimatch drr` asked for K images in one process
-//     (gantry form, plastimatch.h run_plastimatch_views), its image 0 checked against the single view.
+//     the scene naming the CT file (hu, the same mu_water), the very imager of the in-process rows (exact
+//     JSON numbers) and K poses of tiny different translations; its one-pose EXR is checked against the
+//     in-process render (equal to float32 rounding). plastimatch: `plastimatch drr` asked for K images in one
+//     process (gantry form, plastimatch.h run_plastimatch_views), its image 0 checked against the single
+//     view.
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 #include <unistd.h>
@@ -31,7 +32,6 @@
 #include <cstdint>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <limits>
 #include <nlohmann/json.hpp>
 #include <optional>
@@ -43,6 +43,7 @@
 #include "app/bench/plastimatch.h"
 #include "app/bench/plot.h"
 #include "app/commands.h"
+#include "core/atomic_file.h"
 #include "core/error.h"
 #include "core/image.h"
 #include "core/imaging_model.h"
@@ -444,34 +445,31 @@ void set_whole(Row& r, const WholeTimes& w) {
   r.whole_per_image_s = w.per_image();
 }
 
-std::string json_number(double x) { return fmt("%.17g", x); }
-std::string json_vec3(const Vec3& v) {
-  return "[" + json_number(v[0]) + ", " + json_number(v[1]) + ", " + json_number(v[2]) + "]";
-}
-
 // A scene-v1 file: the CT `ct` (hu, the bench's mu_water: the same mu as bench::read_ct_mu), the
-// imager `im` (every number %.17g), `count` poses (pose k translated by k * kWholePoseStepMm in x),
-// method exact, output `exr` with the default compression.
+// imager `im` (JSON numbers round-trip exactly), `count` poses (pose k translated by k * kWholePoseStepMm
+// in x), method exact, output `exr` with the default compression.
 void write_whole_scene(const fs::path& path, const fs::path& ct, const Imager& im, int count,
                        const fs::path& exr) {
-  std::string s = "{\n  \"scene\": \"drrlab-1\",\n";
-  s += "  \"volume\": { \"file\": " + nlohmann::json(ct.string()).dump() + " },\n";
-  s += "  \"attenuation\": { \"model\": \"hu\", \"mu_water\": " + json_number(bench::kMuWaterPerMm) + " },\n";
-  s += "  \"imagers\": [\n    { \"name\": \"ap\",\n      \"source\": " + json_vec3(im.source_w_mm) + ",\n";
-  s += "      \"detector\": { \"center\": " + json_vec3(im.center_w_mm) + ",\n";
-  s += "                    \"u\": " + json_vec3(im.u_w) + ", \"v\": " + json_vec3(im.v_w) + ",\n";
-  s += "                    \"pixels\": [" + std::to_string(im.cols) + ", " + std::to_string(im.rows) +
-       "], \"spacing\": [" + json_number(im.du_mm) + ", " + json_number(im.dv_mm) + "] } }\n  ],\n";
-  s += "  \"poses\": [\n";
+  const auto vec = [](const Vec3& v) { return nlohmann::json::array({v[0], v[1], v[2]}); };
+  nlohmann::json poses = nlohmann::json::array();
   for (int k = 0; k < count; ++k)
-    s += "    { \"parameterization\": \"euler\", \"values\": [" + json_number(k * kWholePoseStepMm) +
-         ", 0, 0, 0, 0, 0] }" + (k + 1 < count ? ",\n" : "\n");
-  s += "  ],\n  \"render\": { \"method\": \"exact\", \"derivatives\": false },\n";
-  s += "  \"output\": { \"path\": " + nlohmann::json(exr.string()).dump() + " }\n}\n";
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out << s;
-  out.close();
-  if (!out) fail(path.string(), "cannot write the whole-process scene");
+    poses.push_back({{"parameterization", "euler"}, {"values", {k * kWholePoseStepMm, 0, 0, 0, 0, 0}}});
+  const nlohmann::json scene = {{"scene", "drrlab-1"},
+                                {"volume", {{"file", ct.string()}}},
+                                {"attenuation", {{"model", "hu"}, {"mu_water", bench::kMuWaterPerMm}}},
+                                {"imagers",
+                                 {{{"name", "ap"},
+                                   {"source", vec(im.source_w_mm)},
+                                   {"detector",
+                                    {{"center", vec(im.center_w_mm)},
+                                     {"u", vec(im.u_w)},
+                                     {"v", vec(im.v_w)},
+                                     {"pixels", {im.cols, im.rows}},
+                                     {"spacing", {im.du_mm, im.dv_mm}}}}}}},
+                                {"poses", poses},
+                                {"render", {{"method", "exact"}, {"derivatives", false}}},
+                                {"output", {{"path", exr.string()}}}};
+  write_file_atomically(path, scene.dump(2) + "\n", "whole-process scene");
 }
 
 // The one-pose run's EXR against the in-process render: equal to float32 rounding, else the
@@ -773,8 +771,9 @@ void print_report_header(const ExactBench& b) {
         "whole_spd = plastimatch exact's whole_s/img / ours\n",
         b.opt.whole_poses, b.opt.median ? "median" : "minimum", b.opt.repeat);
     std::printf(
-        "  ours: %s -q drr SCENE.json (the CT file, attenuation hu mu_water %.17g, the same imager in "
-        "%%.17g, pose k = translation k * %g mm in x, method exact, default output compression); its 1-pose "
+        "  ours: %s -q drr SCENE.json (the CT file, attenuation hu mu_water %.17g, the same imager, its "
+        "numbers exact, pose k = translation k * %g mm in x, method exact, default output compression); its "
+        "1-pose "
         "EXR equals the in-process render to float32 rounding (max abs diff %.3g, max rel %.3g)\n",
         b.self_exe.c_str(), bench::kMuWaterPerMm, kWholePoseStepMm, b.whole_exr_max_abs, b.whole_exr_max_rel);
     if (b.with_peer())
