@@ -468,7 +468,7 @@ TEST(ExactCaster, PacketPathMatchesOneRayPathBitForBit) {
 
 // The packet path on the stiff geometries of ExactCasterStiff.*: extreme spacings (0.01 mm,
 // 50 mm), 1-voxel-thick volumes, distant sources, detectors behind the source, grazing rays
-// along a face: bit-identical to the one-ray path, and within 1e-12 of the Siddon reference.
+// along a face: every path bit-identical to the one-ray path, and within 1e-12 of the Siddon reference.
 TEST(ExactCaster, PacketPathOnStiffGeometries) {
   test::FpTrap trap;
   std::mt19937_64 rng(33);
@@ -502,15 +502,23 @@ TEST(ExactCaster, PacketPathOnStiffGeometries) {
         b_g[l] = T * b_w;
         len[l] = (b_w - a_w).norm();
       }
-      RayIntegral got[ExactCaster::kPacketSize];
-      caster.integrate_grid_packet(T * a_w, b_g, len, ExactCaster::kPacketSize, got);
-      for (int l = 0; l < ExactCaster::kPacketSize; ++l) {
-        const RayIntegral want = caster.integrate_grid(T * a_w, b_g[l], len[l]);
-        ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0) << k.spacing << " batch " << batch;
-        ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
-        worst =
-            std::max(worst, rel_err(got[l].U, siddon_reference(v, a_w, bw[l], Eigen::Isometry3d::Identity()),
-                                    voxel_floor(v)));
+      // Every packet path this CPU runs (and the scalar one) against the one-ray path.
+      for (ExactCaster::Path path :
+           {ExactCaster::Path::avx512, ExactCaster::Path::avx2, ExactCaster::Path::scalar}) {
+        if (!ExactCaster::path_supported(path)) continue;
+        caster.set_path(path);
+        RayIntegral got[ExactCaster::kPacketSize];
+        caster.integrate_grid_packet(T * a_w, b_g, len, ExactCaster::kPacketSize, got);
+        for (int l = 0; l < ExactCaster::kPacketSize; ++l) {
+          const RayIntegral want = caster.integrate_grid(T * a_w, b_g[l], len[l]);
+          ASSERT_EQ(std::memcmp(&got[l].U, &want.U, sizeof(double)), 0)
+              << ExactCaster::path_name(path) << ", " << k.spacing << " batch " << batch;
+          ASSERT_EQ(std::memcmp(&got[l].L_mm, &want.L_mm, sizeof(double)), 0);
+          if (path == ExactCaster::Path::scalar)
+            worst = std::max(worst,
+                             rel_err(got[l].U, siddon_reference(v, a_w, bw[l], Eigen::Isometry3d::Identity()),
+                                     voxel_floor(v)));
+        }
       }
     }
   }
